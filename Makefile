@@ -1,0 +1,30 @@
+# `make run`: the main job on the embedded default (OP-RL on charging & delivery, quick budget,
+# local MLflow store under ./mlruns/). `make test`: the test suite. Both set up .venv first.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: run test lint clean
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch first, pinned: a CPU wheel here; plain `torch` would pull a multi-GB CUDA build
+	$(BIN)/pip install -q -c constraints.txt torch==2.13.0
+	$(BIN)/pip install -q -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/oprl train --env delivery --scheme oprl --budget quick
+
+test: $(STAMP)
+	$(BIN)/ruff check oprl_cli envs tests
+	$(BIN)/pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check oprl_cli envs tests
+	$(BIN)/ruff format --check oprl_cli envs tests
+
+clean:
+	rm -rf $(VENV) mlruns

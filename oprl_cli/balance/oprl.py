@@ -1,0 +1,117 @@
+"""OP-RL's learned balancer (Sec. IV-C, V; Algorithm 1).
+
+One iteration, driven by the trainer:
+  1. the learner's exploring policy samples full trajectories into the buffer until it holds M
+     (the first iteration samples M, later ones M - K; Algorithm 1 line 8);
+  2. WeightUpdate: `weight_updates` steps of the Bradley-Terry cross-entropy (eqs. (8)-(9)) on
+     batches of pairs that OP-Pareto orders strictly (lines 9-12);
+  3. retain the top K trajectories (line 7 of the next iteration).
+PolicyUpdate (lines 13-16) is the learner's own update schedule: every learner step scalarises
+its batch with the CURRENT W, so the policy always optimises the latest balanced reward (eq. (6)).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from oprl_cli.balance.base import RewardScheme, Trajectory
+from oprl_cli.balance.buffer import Packed, TrajectoryBuffer
+from oprl_cli.balance.weight_net import WeightNet
+from oprl_cli.config import OPRLConfig
+from oprl_cli.registry import EnvInfo
+
+
+class OPRL(RewardScheme):
+    def __init__(self, cfg: OPRLConfig, info: EnvInfo, rng: np.random.Generator):
+        self.cfg = cfg
+        self.reward_dim = info.reward_dim
+        self.rng = rng
+        self.net = WeightNet(info.observation_space, int(info.action_space.n), info.reward_dim, cfg.hidden)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate)
+        self.buffer = TrajectoryBuffer(cfg.capacity)
+        self.pending: list[Trajectory] = []  # episodes that ended after the buffer filled
+        self.iteration = 0
+
+    def weights(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(obs, actions)
+
+    def observe_episode(self, trajectory: Trajectory) -> None:
+        if self.buffer.full:
+            self.pending.append(trajectory)
+        else:
+            self.buffer.add(trajectory)
+
+    def ready(self) -> bool:
+        return self.buffer.full
+
+    def learned_returns(self, packed: Packed, ids: np.ndarray) -> torch.Tensor:
+        """sum_t sum_i w_i(s_t, a_t) r_i(s_t, a_t) for the trajectories `ids` (the exponent of eq. (8))."""
+        starts, ends = packed.offsets[ids], packed.offsets[ids + 1]
+        counts = ends - starts
+        seg = np.repeat(np.arange(len(ids)), counts)
+        rows = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) + np.arange(counts.sum())
+        rows_t = torch.from_numpy(rows)
+        per_step = (self.net(packed.obs[rows_t], packed.actions[rows_t]) * packed.rewards[rows_t]).sum(-1)
+        return torch.zeros(len(ids)).index_add(0, torch.from_numpy(seg), per_step)
+
+    def update(self) -> dict[str, float]:
+        t0 = time.perf_counter()
+        pairs = self.buffer.ordered_pairs()
+        packed = self.buffer.pack()
+        losses = []
+        if len(pairs):
+            for _ in range(self.cfg.weight_updates):
+                batch = pairs[self.rng.integers(0, len(pairs), size=self.cfg.pair_batch)]
+                ids, inverse = np.unique(batch, return_inverse=True)
+                ret = self.learned_returns(packed, ids)
+                better, worse = ret[inverse[:, 0]], ret[inverse[:, 1]]
+                # eq. (9): -log P[tau1 > tau2] with P from eq. (8) = softplus(R(tau2) - R(tau1))
+                loss = F.softplus(worse - better).mean()
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                losses.append(loss.item())
+        accuracy = self.pair_accuracy(packed, pairs)
+        returns = self.buffer.return_matrix()
+        n = len(returns)
+        metrics = {
+            "balancer/iteration": float(self.iteration),
+            "balancer/loss": float(np.mean(losses)) if losses else float("nan"),
+            "balancer/pair_accuracy": accuracy,
+            "balancer/ordered_pair_share": len(pairs) / max(n * (n - 1) / 2, 1),
+            "balancer/buffer_best_main": float(returns[:, 0].max()),
+            "balancer/buffer_mean_main": float(returns[:, 0].mean()),
+        }
+        self.buffer.retain(self.cfg.retain)
+        while self.pending and not self.buffer.full:
+            self.buffer.add(self.pending.pop(0))
+        self.iteration += 1
+        metrics["perf/balancer_seconds"] = time.perf_counter() - t0
+        return metrics
+
+    def pair_accuracy(self, packed: Packed, pairs: np.ndarray) -> float:
+        """Share of strictly ordered buffer pairs whose order the learned returns reproduce."""
+        if not len(pairs):
+            return float("nan")
+        with torch.no_grad():
+            ret = self.learned_returns(packed, np.arange(len(self.buffer))).numpy()
+        return float(np.mean(ret[pairs[:, 0]] > ret[pairs[:, 1]]))
+
+    def state_dict(self) -> dict[str, object]:
+        return {
+            "net": self.net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "pending": self.pending,
+            "iteration": self.iteration,
+        }
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        self.net.load_state_dict(state["net"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.pending, self.iteration = state["pending"], state["iteration"]

@@ -1,0 +1,60 @@
+"""Hand-designed schemes: main reward only, fixed weights, and the dynamic rules of the paper."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from oprl_cli.balance.base import RewardScheme
+
+
+class FixedWeights(RewardScheme):
+    """w(s, a) = a constant vector; main-only is (1, 0, ..., 0)."""
+
+    def __init__(self, weights: tuple[float, ...]):
+        self.reward_dim = len(weights)
+        self._w = torch.tensor(weights, dtype=torch.float32)
+
+    def weights(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self._w.expand(len(actions), -1)
+
+
+def main_only(reward_dim: int) -> FixedWeights:
+    return FixedWeights((1.0,) + (0.0,) * (reward_dim - 1))
+
+
+class DynamicRule(RewardScheme):
+    """Weights given by a rule of named state features (eqs. (10)-(12) of Sec. VI).
+
+    `feature(obs, name)` returns the named column of a batch of observations, so a rule reads
+    "battery" or "health" without knowing the observation layout.
+    """
+
+    def __init__(
+        self,
+        rule: Callable[[Callable[[str], torch.Tensor]], torch.Tensor],
+        feature: Callable[[torch.Tensor, str], torch.Tensor],
+        reward_dim: int,
+    ):
+        self.rule, self.feature, self.reward_dim = rule, feature, reward_dim
+
+    def weights(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.rule(lambda name: self.feature(obs, name))
+
+
+def eq10(delta: float) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
+    """Eq. (10): w_d = 1, w_c = -1 if battery >= delta, else w_d = -1, w_c = 1.
+
+    The battery is the one at which the action is taken (w is a function of (s, a)).
+    """
+
+    def rule(feature: Callable[[str], torch.Tensor]) -> torch.Tensor:
+        high = feature("battery") >= delta
+        w_d = torch.where(high, 1.0, -1.0)
+        return torch.stack([w_d, -w_d], dim=-1)
+
+    return rule
+
+
+DYNAMIC_RULES = {"eq10": eq10}

@@ -1,0 +1,27 @@
+"""The weight estimation network W(s, a) -> w (Sec. V-B, Fig. 3)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from gymnasium import spaces
+from torch import nn
+from torch.nn import functional as F
+
+from oprl_cli.learners.networks import mlp, obs_encoder
+
+
+class WeightNet(nn.Module):
+    """Shaped like the policy network with the (one-hot) action appended to the state
+    (Appendix C-A); a softmax output keeps w_i in [0, 1] with sum_i w_i = 1 (eq. (4))."""
+
+    def __init__(self, obs_space: spaces.Space, n_actions: int, reward_dim: int, hidden: Sequence[int]):
+        super().__init__()
+        self.n_actions = n_actions
+        self.encoder, dim = obs_encoder(obs_space)
+        self.head = mlp(dim + n_actions, hidden, reward_dim)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([self.encoder(obs), F.one_hot(actions.long(), self.n_actions).float()], dim=-1)
+        return torch.softmax(self.head(x), dim=-1)

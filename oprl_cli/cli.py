@@ -1,0 +1,164 @@
+"""The `oprl` command line. Each command builds a config and calls library code."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import click
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from oprl_cli.config import ConfigError, parse_set, resolve
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="OP-RL: learn state-dependent weights of auxiliary rewards; train, compare, tabulate.",
+)
+console = Console()
+err = Console(stderr=True)
+
+TrackingUri = Annotated[
+    str | None,
+    typer.Option("--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [default: sqlite store under ./mlruns/]."),
+]
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """One line on stderr, no traceback."""
+    err.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
+    return typer.Exit(code)
+
+
+def _parse_weights(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--weights {text!r}: expected comma-separated numbers, e.g. 0.7,0.3") from None
+
+
+def _tracker(uri: str | None):
+    from oprl_cli.tracking import Tracker
+
+    return Tracker(uri)
+
+
+@app.command()
+def train(
+    env: Annotated[str, typer.Option(help="Environment: delivery.")] = "delivery",
+    scheme: Annotated[str, typer.Option(help="Reward scheme: main, fixed, dynamic, oprl.")] = "main",
+    weights: Annotated[str | None, typer.Option(help="fixed: one weight per objective, main first, e.g. 0.7,0.3.")] = None,
+    delta: Annotated[float | None, typer.Option(help="dynamic: the threshold delta of eq. (10).")] = None,
+    gamma: Annotated[float | None, typer.Option(help="Discount factor in (0, 1].")] = None,
+    seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
+    budget: Annotated[str, typer.Option(help="Budget from experiments.toml: quick or paper.")] = "quick",
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override any setting: path=value (repeatable).")] = None,
+    tracking_uri: TrackingUri = None,
+    experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
+) -> None:
+    """Train one tracked run and evaluate its greedy policy."""
+    try:
+        overrides: dict[str, Any] = {"scheme.name": scheme}
+        if weights is not None:
+            overrides["scheme.weights"] = _parse_weights(weights)
+        for flag, value in (("scheme.delta", delta), ("gamma", gamma), ("seed", seed)):
+            if value is not None:
+                overrides[flag] = value
+        overrides.update(parse_set(item) for item in set_ or [])
+        cfg = resolve(env, budget, overrides, experiments)
+        tracker = _tracker(tracking_uri)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+
+    from oprl_cli.runner import execute
+
+    command = shlex.join(["oprl", *sys.argv[1:]])
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("env steps  episodes {task.fields[episodes]}  {task.fields[main_name]} {task.fields[main]:.2f}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=console, transient=False) as bar:
+        task = bar.add_task(cfg.run_name, total=cfg.total_steps, episodes=0, main=0.0, main_name="main")
+
+        def progress(p: dict[str, Any]) -> None:
+            bar.update(task, completed=p["env_steps"], episodes=p["episodes"], main=p["main"], main_name=p["main_name"])
+
+        try:
+            outcome = execute(cfg, tracker, command, progress=progress)
+        except KeyboardInterrupt:
+            raise fail("interrupted; the run is marked KILLED", 130) from None
+    _summary(cfg, outcome, tracker.uri)
+
+
+def _summary(cfg, outcome, uri: str) -> None:
+    from oprl_cli.registry import make_env
+    from oprl_cli.tracking import ui_command
+
+    table = Table(title=f"{outcome.run_name}  (run {outcome.run_id})", show_header=True)
+    table.add_column("greedy evaluation")
+    table.add_column("value", justify="right")
+    for key, value in outcome.evaluation.metrics.items():
+        table.add_row(key, f"{value:.3g}")
+    env = make_env(cfg.env).unwrapped
+    if hasattr(env, "solve_optimal"):
+        best, _ = env.solve_optimal()
+        table.add_row(f"DP optimum ({env.objective_names[0]})", str(best))
+    table.add_row("env steps / episodes", f"{outcome.env_steps} / {outcome.episodes}")
+    table.add_row("wall time", f"{outcome.wall_seconds:.1f} s ({outcome.env_steps / outcome.wall_seconds:.0f} env steps/s)")
+    console.print(table)
+    trace = outcome.evaluation.trace
+    w_cols = [c for c in trace.columns if c.startswith("w_")]
+    if w_cols:
+        # what the scheme weighted along the greedy episode, at the steps that earned a reward
+        earned = trace[[c for c in trace.columns if c.startswith("r_")]].sum(axis=1) > 0
+        shown = trace.loc[earned].drop(columns=["episode"]).round(2)
+        console.print(f"weights at the {len(shown)} rewarded steps of the greedy episode (first 20):")
+        console.print(shown.head(20).to_string(index=False), markup=False, soft_wrap=True)
+    console.print(f"browse the runs:  {ui_command(uri)}", markup=False, soft_wrap=True)
+
+
+@app.command("eval")
+def eval_(
+    run_id: Annotated[str, typer.Argument(help="MLflow run id of a finished training run.")],
+    episodes: Annotated[int, typer.Option(help="Greedy evaluation episodes (>= 1).")] = 1,
+    tracking_uri: TrackingUri = None,
+) -> None:
+    """Evaluate a run's saved policy greedily and log `eval/` metrics to the same run."""
+    if episodes < 1:
+        raise fail(f"--episodes {episodes}: must be >= 1")
+    from oprl_cli.runner import evaluate_run
+
+    try:
+        cfg, evaluation, _ = evaluate_run(_tracker(tracking_uri), run_id, episodes)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    table = Table(title=f"{cfg.run_name}  (run {run_id}), {episodes} greedy episode(s)")
+    table.add_column("metric")
+    table.add_column("mean", justify="right")
+    for key, value in evaluation.metrics.items():
+        table.add_row(key, f"{value:.3g}")
+    console.print(table)
+
+
+def main() -> None:
+    """Console entry point: usage errors become one line on stderr with exit code 2."""
+    try:
+        code = app(standalone_mode=False)
+    except click.UsageError as exc:
+        err.print(f"error: {exc.format_message()}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except click.Abort:
+        sys.exit(130)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    sys.exit(code if isinstance(code, int) else 0)

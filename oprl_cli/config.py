@@ -1,0 +1,379 @@
+"""Run configuration: frozen dataclasses, TOML loading, and validation with one-line messages.
+
+Resolution order of a run's settings (later wins): dataclass defaults, the environment's entry in
+`experiments.toml` (`[<env>.defaults]`), the chosen budget (`[<env>.budgets.<name>]`), CLI flags,
+then `--set path=value`. Every path is the dotted field path of `RunConfig` (e.g. `dqn.batch_size`,
+`scheme.oprl.capacity`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+
+class ConfigError(ValueError):
+    """Bad user input; the CLI prints the message on one line and exits with code 2."""
+
+
+ENV_NAMES = ("delivery",)
+SCHEME_NAMES = ("main", "fixed", "dynamic", "oprl")
+LEARNER_NAMES = ("dqn",)
+DYNAMIC_RULES = ("eq10",)
+
+
+def _require(ok: bool, path: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{path}: {message}")
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Deep Q-learning (Sec. VI-B, Appendix C-A): MLP, target network, epsilon-greedy."""
+
+    learning_rate: float = 1e-3
+    """Adam step size."""
+    buffer_size: int = 50_000
+    """Replay capacity in transitions (reward vectors are stored, never scalars)."""
+    batch_size: int = 64
+    """Transitions per gradient step."""
+    learning_starts: int = 1_000
+    """Env steps collected before the first gradient step."""
+    train_freq: int = 1
+    """Env steps between gradient phases."""
+    gradient_steps: int = 1
+    """Gradient steps per phase."""
+    target_update_interval: int = 500
+    """Gradient steps between hard target-network copies."""
+    exploration_initial_eps: float = 1.0
+    """Epsilon at step 0."""
+    exploration_final_eps: float = 0.05
+    """Epsilon floor; > 0 so every action keeps a non-zero probability (condition 2, Sec. IV-D)."""
+    exploration_fraction: float = 0.3
+    """Share of the budget over which epsilon decays linearly."""
+    hidden: tuple[int, ...] = (100, 50)
+    """Hidden layer sizes; the paper's net is 4-100-50-4 (Appendix C-A)."""
+    max_grad_norm: float = 10.0
+    """Gradient-norm clip."""
+
+    def validate(self, path: str) -> None:
+        _require(self.learning_rate > 0, f"{path}.learning_rate", f"must be > 0, got {self.learning_rate}")
+        for name in ("buffer_size", "batch_size", "train_freq", "gradient_steps", "target_update_interval"):
+            value = getattr(self, name)
+            _require(value >= 1, f"{path}.{name}", f"must be >= 1, got {value}")
+        _require(self.learning_starts >= 0, f"{path}.learning_starts", "must be >= 0")
+        _require(self.batch_size <= self.buffer_size, f"{path}.batch_size", "must be <= buffer_size")
+        for name in ("exploration_initial_eps", "exploration_final_eps"):
+            value = getattr(self, name)
+            _require(0 < value <= 1, f"{path}.{name}", f"must be in (0, 1], got {value}")
+        _require(0 < self.exploration_fraction <= 1, f"{path}.exploration_fraction", "must be in (0, 1]")
+        _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{path}.hidden", "needs sizes >= 1")
+        _require(self.max_grad_norm > 0, f"{path}.max_grad_norm", "must be > 0")
+
+
+@dataclass(frozen=True)
+class OPRLConfig:
+    """The learned balancer (Sec. IV-V, Algorithm 1)."""
+
+    capacity: int = 300
+    """M: trajectories in the buffer at each WeightUpdate phase (Appendix C-A)."""
+    retain: int = 150
+    """K: top "preference optimal" trajectories kept from one iteration to the next (Sec. V-A)."""
+    weight_updates: int = 200
+    """WeightUpdate steps per iteration (Algorithm 1, lines 9-12)."""
+    pair_batch: int = 64
+    """Strictly OP-Pareto-ordered pairs per WeightUpdate step."""
+    learning_rate: float = 1e-3
+    """Adam step size of the weight network."""
+    hidden: tuple[int, ...] = (100, 50)
+    """Hidden sizes: shaped like the policy net, with the action appended to the input (Appendix C)."""
+
+    def validate(self, path: str) -> None:
+        for name in ("capacity", "retain", "weight_updates", "pair_batch"):
+            value = getattr(self, name)
+            _require(value >= 1, f"{path}.{name}", f"must be >= 1, got {value}")
+        _require(
+            self.retain < self.capacity,
+            f"{path}.retain",
+            f"K must be < M (capacity), got K={self.retain} M={self.capacity}",
+        )
+        _require(self.learning_rate > 0, f"{path}.learning_rate", "must be > 0")
+        _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{path}.hidden", "needs sizes >= 1")
+
+
+@dataclass(frozen=True)
+class SchemeConfig:
+    """How reward vectors become the scalar the learner optimises."""
+
+    name: str = "main"
+    """One of main, fixed, dynamic, oprl."""
+    weights: tuple[float, ...] = ()
+    """`fixed` only: one weight per objective, main objective first."""
+    rule: str = "eq10"
+    """`dynamic` only: which hand-designed rule (eq. (10) for charging & delivery)."""
+    delta: float = 9.0
+    """`dynamic` only: the threshold delta of the rule."""
+    oprl: OPRLConfig = field(default_factory=OPRLConfig)
+    """`oprl` only: the balancer's settings."""
+
+    def validate(self, path: str) -> None:
+        _require(self.name in SCHEME_NAMES, f"{path}.name", f"unknown scheme {self.name!r}; allowed: {', '.join(SCHEME_NAMES)}")
+        _require(self.rule in DYNAMIC_RULES, f"{path}.rule", f"unknown rule {self.rule!r}; allowed: {', '.join(DYNAMIC_RULES)}")
+        _require(self.delta >= 0, f"{path}.delta", f"must be >= 0, got {self.delta}")
+        if self.name == "fixed":
+            _require(len(self.weights) > 0, f"{path}.weights", "the fixed scheme needs weights, e.g. --weights 0.7,0.3")
+        self.oprl.validate(f"{path}.oprl")
+
+    @property
+    def setting(self) -> str:
+        """Short label of the swept setting, used in run names."""
+        if self.name == "fixed":
+            return "w" + "-".join(f"{w:g}" for w in self.weights)
+        if self.name == "dynamic":
+            return f"{self.rule}-delta{self.delta:g}"
+        if self.name == "oprl":
+            return f"M{self.oprl.capacity}-K{self.oprl.retain}"
+        return "main"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One training run: environment, reward scheme, learner, budget and seed."""
+
+    env: str = "delivery"
+    """Environment name (see `oprl_cli.registry`)."""
+    scheme: SchemeConfig = field(default_factory=SchemeConfig)
+    """The reward scheme."""
+    learner: str = "dqn"
+    """The learner; the environment's default when not given."""
+    dqn: DQNConfig = field(default_factory=DQNConfig)
+    """DQN settings."""
+    gamma: float = 0.95
+    """Discount factor (0.95 in every OP-RL experiment of the paper)."""
+    seed: int = 0
+    """Seeds torch, numpy and the environments."""
+    total_steps: int = 60_000
+    """Training budget in env steps."""
+    n_envs: int = 1
+    """Environments stepped in lock-step."""
+    eval_episodes: int = 1
+    """Greedy evaluation episodes at the end of training (the delivery game is deterministic)."""
+    torch_threads: int = 1
+    """torch intra-op threads; one keeps parallel runs from fighting over cores."""
+    log_interval: int = 1_000
+    """Env steps between logged learner metrics (loss, epsilon, env steps per second)."""
+    budget: str = "quick"
+    """Name of the budget the run was resolved with (informational)."""
+
+    def validate(self) -> None:
+        _require(self.env in ENV_NAMES, "env", f"unknown env {self.env!r}; allowed: {', '.join(ENV_NAMES)}")
+        _require(self.learner in LEARNER_NAMES, "learner", f"unknown learner {self.learner!r}; allowed: {', '.join(LEARNER_NAMES)}")
+        _require(0 < self.gamma <= 1, "gamma", f"must be in (0, 1], got {self.gamma}")
+        for name in ("total_steps", "n_envs", "eval_episodes", "torch_threads", "log_interval"):
+            value = getattr(self, name)
+            _require(value >= 1, name, f"must be >= 1, got {value}")
+        _require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+        self.scheme.validate("scheme")
+        self.dqn.validate("dqn")
+
+    @property
+    def run_name(self) -> str:
+        """CleanRL-style name: `{env}__{scheme}__{setting}__s{seed}`."""
+        setting = self.scheme.setting if self.scheme.name != "main" else f"gamma{self.gamma:g}"
+        return f"{self.env}__{self.scheme.name}__{setting}__s{self.seed}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(self.to_dict())
+
+    def flat(self) -> dict[str, Any]:
+        """Dotted-path view (`scheme.oprl.capacity`), used as MLflow params."""
+        return flatten(self.to_dict())
+
+    @property
+    def config_hash(self) -> str:
+        """Stable hash of the resolved settings (the budget label excluded)."""
+        data = self.to_dict()
+        data.pop("budget")
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{path}."))
+        else:
+            out[path] = value
+    return out
+
+
+def _field_paths(cls: type, prefix: str = "") -> list[str]:
+    paths = []
+    for f in dataclasses.fields(cls):
+        hint = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(hint):
+            paths.extend(_field_paths(hint, f"{prefix}{f.name}."))
+        else:
+            paths.append(f"{prefix}{f.name}")
+    return paths
+
+
+def _unknown_key(path: str, allowed: list[str], source: str) -> ConfigError:
+    close = difflib.get_close_matches(path, allowed, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    return ConfigError(f"{source}unknown key {path!r}{hint}")
+
+
+def _coerce(value: Any, hint: Any, path: str, source: str) -> Any:
+    """Check one value against a field's type; ints are accepted for floats, nothing else is cast."""
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        item = typing.get_args(hint)[0]
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{source}{path}: expected a list of {item.__name__}, got {value!r}")
+        return tuple(_coerce(v, item, f"{path}[{i}]", source) for i, v in enumerate(value))
+    if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if hint is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if hint in (str, bool) and type(value) is hint:
+        return value
+    raise ConfigError(f"{source}{path}: expected {hint.__name__}, got {value!r}")
+
+
+def build(cls: type, data: dict[str, Any], prefix: str = "", source: str = "") -> Any:
+    """Build a (nested) frozen dataclass from plain data, rejecting unknown keys and wrong types."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        path = f"{prefix}{key}"
+        if key not in names:
+            raise _unknown_key(path, _field_paths(RunConfig), source)
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{source}{path}: expected a table, got {value!r}")
+            kwargs[key] = build(hint, value, f"{path}.", source)
+        else:
+            kwargs[key] = _coerce(value, hint, path, source)
+    return cls(**kwargs)
+
+
+def nest(overrides: dict[str, Any]) -> dict[str, Any]:
+    """`{"a.b": 1}` -> `{"a": {"b": 1}}`, merging paths that share a prefix."""
+    out: dict[str, Any] = {}
+    for path, value in overrides.items():
+        node = out
+        *parents, leaf = path.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{path}: {p!r} is a value, not a table")
+        node[leaf] = value
+    return out
+
+
+def merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def parse_set(item: str) -> tuple[str, Any]:
+    """Parse one `--set path=value`; the value uses TOML syntax, a bare word is taken as a string."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected path=value, e.g. --set dqn.batch_size=128")
+    path, raw = (part.strip() for part in item.split("=", 1))
+    if not path or not raw:
+        raise ConfigError(f"--set {item!r}: expected path=value, e.g. --set dqn.batch_size=128")
+    if path not in _field_paths(RunConfig):
+        raise _unknown_key(path, _field_paths(RunConfig), "--set: ")
+    try:
+        return path, tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if raw.replace("_", "").replace("-", "").isalnum():
+            return path, raw
+        raise ConfigError(f"--set {item!r}: {raw!r} is not a TOML value") from None
+
+
+def default_experiments_path() -> Path:
+    """`$OPRL_EXPERIMENTS`, else `./experiments.toml`, else the copy beside the package sources."""
+    if env := os.environ.get("OPRL_EXPERIMENTS"):
+        return Path(env)
+    here = Path.cwd() / "experiments.toml"
+    return here if here.exists() else Path(__file__).resolve().parent.parent / "experiments.toml"
+
+
+def load_experiments(path: Path) -> dict[str, Any]:
+    """Read `experiments.toml`; syntax errors name the file and line."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read experiments file ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    for env, table in data.items():
+        if env not in ENV_NAMES:
+            raise ConfigError(f"{path}: unknown environment table {env!r}; allowed: {', '.join(ENV_NAMES)}")
+        for key in table:
+            if key not in ("defaults", "budgets"):
+                raise _unknown_key(f"{env}.{key}", [f"{env}.defaults", f"{env}.budgets"], f"{path}: ")
+    return data
+
+
+def resolve(
+    env: str,
+    budget: str,
+    overrides: dict[str, Any],
+    experiments: Path | None = None,
+) -> RunConfig:
+    """Resolve and validate a run's configuration (see the module docstring for the order)."""
+    if env not in ENV_NAMES:
+        raise ConfigError(f"unknown env {env!r}; allowed: {', '.join(ENV_NAMES)}")
+    path = experiments or default_experiments_path()
+    table = load_experiments(path).get(env, {})
+    budgets = table.get("budgets", {})
+    if budget not in budgets:
+        allowed = ", ".join(budgets) or "none defined"
+        raise ConfigError(f"unknown budget {budget!r} for env {env!r}; allowed: {allowed} (from {path})")
+    layers = [
+        (table.get("defaults", {}), f"{path}: [{env}.defaults] "),
+        (budgets[budget], f"{path}: [{env}.budgets.{budget}] "),
+        (nest(overrides), ""),
+    ]
+    data: dict[str, Any] = {"env": env, "budget": budget}
+    for layer, source in layers:
+        build(RunConfig, layer, source=source)  # type-check each layer against its own source
+        data = merge(data, layer)
+    cfg = build(RunConfig, data)
+    cfg.validate()
+    return cfg
+
+
+def from_toml(text: str) -> RunConfig:
+    """Rebuild a run's config from its `config.toml` artifact."""
+    cfg = build(RunConfig, tomllib.loads(text))
+    cfg.validate()
+    return cfg
+

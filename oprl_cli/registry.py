@@ -1,0 +1,70 @@
+"""Environment names known to the CLI, how to build them, and what the rest of oprl reads off them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+
+import envs  # noqa: F401  (registers the oprl/* ids, also in spawned workers)
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """A named environment: its Gymnasium id and the learner that suits it by default."""
+
+    name: str
+    gym_id: str
+    learner: str
+    kwargs: tuple[tuple[str, Any], ...] = ()
+
+
+ENV_SPECS: dict[str, EnvSpec] = {
+    "delivery": EnvSpec("delivery", "oprl/ChargingDelivery-v0", learner="dqn"),
+}
+
+
+class EnvInfo(NamedTuple):
+    """What schemes and learners need to know about an environment (MO-Gymnasium conventions)."""
+
+    observation_space: gym.Space
+    action_space: gym.Space
+    reward_dim: int
+    objective_names: tuple[str, ...]
+    feature_names: tuple[str, ...]
+
+
+def make_env(name: str) -> gym.Env:
+    spec = ENV_SPECS[name]
+    # The passive checker expects scalar rewards; ours are vectors (MO-Gymnasium convention).
+    return gym.make(spec.gym_id, disable_env_checker=True, **dict(spec.kwargs))
+
+
+def env_info(env: gym.Env) -> EnvInfo:
+    base = env.unwrapped
+    dim = int(base.reward_dim)
+    names = tuple(getattr(base, "objective_names", None) or (f"obj{i}" for i in range(dim)))
+    return EnvInfo(env.observation_space, env.action_space, dim, names, tuple(getattr(base, "feature_names", ())))
+
+
+def feature(obs: Any, info: EnvInfo, name: str) -> Any:
+    """Column `name` of a batch of observations (a flat vector, or the `features` entry of a Dict)."""
+    if name not in info.feature_names:
+        raise KeyError(f"the environment has no feature {name!r}; it has {', '.join(info.feature_names)}")
+    vec = obs["features"] if isinstance(obs, dict) else obs
+    return vec[..., info.feature_names.index(name)]
+
+
+def check_weights(weights: tuple[float, ...], info: EnvInfo) -> None:
+    """Fixed weights must give one finite number per objective."""
+    from oprl_cli.config import ConfigError
+
+    if len(weights) != info.reward_dim:
+        raise ConfigError(
+            f"scheme.weights: got {len(weights)} weights {list(weights)}, the env has {info.reward_dim} "
+            f"objectives ({', '.join(info.objective_names)})"
+        )
+    if not np.all(np.isfinite(weights)):
+        raise ConfigError(f"scheme.weights: must be finite numbers, got {list(weights)}")

@@ -1,0 +1,164 @@
+"""MLflow tracking: the only module of oprl that imports mlflow.
+
+Default store: SQLite at `<cwd>/mlruns/mlflow.db` with artifacts under `<cwd>/mlruns/artifacts`,
+both ABSOLUTE (relative URIs break in workers that change directory). `--tracking-uri` or
+`MLFLOW_TRACKING_URI` overrides. Metrics are buffered and sent with `log_batch` (one `log_metric`
+call per point costs ~5.6 ms here; batches are ~60x cheaper).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from oprl_cli import __version__
+from oprl_cli.config import ConfigError
+
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+
+from mlflow.entities import Metric, Param, RunTag  # noqa: E402
+from mlflow.exceptions import MlflowException  # noqa: E402
+from mlflow.tracking import MlflowClient  # noqa: E402
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME  # noqa: E402
+
+_MAX_METRICS_PER_BATCH = 1000
+_MAX_PARAMS_PER_BATCH = 100
+
+
+def default_tracking_uri() -> str:
+    """`MLFLOW_TRACKING_URI` if set, else the local SQLite store under `./mlruns/` (absolute)."""
+    if uri := os.environ.get("MLFLOW_TRACKING_URI"):
+        return uri
+    return f"sqlite:///{(Path.cwd() / 'mlruns' / 'mlflow.db').resolve()}"
+
+
+def _local_store_dir(uri: str) -> Path | None:
+    if uri.startswith("sqlite:///"):
+        return Path(uri.removeprefix("sqlite:///")).parent
+    return None
+
+
+def ui_command(uri: str) -> str:
+    """The exact command that browses this store (`mlflow ui` ignores MLFLOW_TRACKING_URI)."""
+    return f"mlflow ui --backend-store-uri {uri}" if _local_store_dir(uri) else f"open {uri} in a browser"
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class Tracker:
+    """A client bound to one tracking URI."""
+
+    def __init__(self, uri: str | None = None):
+        self.uri = uri or default_tracking_uri()
+        store = _local_store_dir(self.uri)
+        if store is not None:
+            try:
+                store.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ConfigError(f"tracking store {store}: cannot create it ({exc.strerror})") from None
+        self.client = MlflowClient(tracking_uri=self.uri)
+
+    def experiment_id(self, name: str) -> str:
+        """Get or create the experiment (one per env)."""
+        exp = self.client.get_experiment_by_name(name)
+        if exp is not None:
+            return exp.experiment_id
+        store = _local_store_dir(self.uri)
+        location = (store / "artifacts" / name).as_uri() if store else None
+        try:
+            return self.client.create_experiment(name, artifact_location=location)
+        except MlflowException:  # created concurrently by another process
+            return self.client.get_experiment_by_name(name).experiment_id
+
+    def start_run(
+        self,
+        experiment: str,
+        run_name: str,
+        tags: dict[str, str],
+        params: dict[str, Any],
+        parent_run_id: str | None = None,
+    ) -> RunHandle:
+        all_tags = {MLFLOW_RUN_NAME: run_name, "git_commit": git_commit(), "oprl_version": __version__, **tags}
+        if parent_run_id:
+            all_tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
+        run = self.client.create_run(self.experiment_id(experiment), tags=all_tags, run_name=run_name)
+        handle = RunHandle(self.client, run.info.run_id)
+        items = [Param(k, str(v)[:6000]) for k, v in params.items()]
+        for i in range(0, len(items), _MAX_PARAMS_PER_BATCH):
+            self.client.log_batch(handle.run_id, params=items[i : i + _MAX_PARAMS_PER_BATCH])
+        return handle
+
+    def open_run(self, run_id: str) -> tuple[RunHandle, Any]:
+        """Reopen an existing run (e.g. for `oprl eval`); unknown ids raise ConfigError."""
+        try:
+            run = self.client.get_run(run_id)
+        except MlflowException:
+            raise ConfigError(f"unknown run id {run_id!r} in tracking store {self.uri}") from None
+        return RunHandle(self.client, run_id), run
+
+    def download_text(self, run_id: str, path: str) -> str:
+        with tempfile.TemporaryDirectory() as tmp:
+            return Path(self.client.download_artifacts(run_id, path, tmp)).read_text()
+
+    def download_torch(self, run_id: str, path: str) -> Any:
+        with tempfile.TemporaryDirectory() as tmp:
+            return torch.load(self.client.download_artifacts(run_id, path, tmp), weights_only=True)
+
+
+class RunHandle:
+    """Buffered metric logging and artifacts for one run."""
+
+    def __init__(self, client: MlflowClient, run_id: str, flush_every: float = 5.0):
+        self.client, self.run_id, self.flush_every = client, run_id, flush_every
+        self._pending: list[Metric] = []
+        self._last_flush = time.monotonic()
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
+        ts = int(time.time() * 1000)
+        self._pending.extend(Metric(k, float(v), ts, int(step)) for k, v in metrics.items() if not math.isnan(v))
+        if len(self._pending) >= _MAX_METRICS_PER_BATCH or time.monotonic() - self._last_flush > self.flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        for i in range(0, len(self._pending), _MAX_METRICS_PER_BATCH):
+            self.client.log_batch(self.run_id, metrics=self._pending[i : i + _MAX_METRICS_PER_BATCH])
+        self._pending.clear()
+        self._last_flush = time.monotonic()
+
+    def set_tags(self, tags: dict[str, str]) -> None:
+        self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)[:5000]) for k, v in tags.items()])
+
+    def log_text(self, text: str, artifact_path: str) -> None:
+        self.client.log_text(self.run_id, text, artifact_path)
+
+    def log_torch(self, state: Any, artifact_path: str) -> None:
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        with tempfile.TemporaryDirectory() as tmp:
+            local = Path(tmp) / Path(artifact_path).name
+            local.write_bytes(buf.getvalue())
+            parent = str(Path(artifact_path).parent)
+            self.client.log_artifact(self.run_id, str(local), None if parent == "." else parent)
+
+    def finish(self, status: str) -> None:
+        """Flush and end the run with MLflow status FINISHED, FAILED or KILLED."""
+        self.flush()
+        self.client.set_terminated(self.run_id, status=status)
+

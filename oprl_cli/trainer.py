@@ -1,0 +1,186 @@
+"""THE training loop, shared by every learner and every reward scheme.
+
+Data flows one way (DESIGN.md): env.step -> reward VECTORS -> the learner's storage -> at learning
+time the scheme turns vectors into scalars with its CURRENT weights -> learner update -> metrics
+dict -> the `log` callback (tracking). Learners and schemes never log.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from oprl_cli.balance import RewardScheme, Trajectory, make_scheme
+from oprl_cli.config import RunConfig
+from oprl_cli.learners.dqn import DQN
+from oprl_cli.registry import EnvInfo, env_info, make_env
+from oprl_cli.vec_env import SyncVecEnv
+
+LogFn = Callable[[dict[str, float], int], None]
+ProgressFn = Callable[[dict[str, Any]], None]
+
+
+@dataclass
+class EvalResult:
+    metrics: dict[str, float]
+    """`eval/<objective>` means over episodes, plus `eval/ep_len` and `eval/balanced_return`."""
+    trace: pd.DataFrame
+    """One row per step: state at the decision, action, weight per objective, reward vector."""
+
+
+@dataclass
+class TrainResult:
+    env_steps: int
+    episodes: int
+    wall_seconds: float
+    info: EnvInfo
+    learner: DQN
+    scheme: RewardScheme
+    evaluation: EvalResult
+
+
+def build(cfg: RunConfig) -> tuple[EnvInfo, RewardScheme, DQN]:
+    """Seed torch and build the scheme and the learner for `cfg` (also used by `oprl eval`)."""
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    probe = make_env(cfg.env)
+    info = env_info(probe)
+    probe.close()
+    scheme = make_scheme(cfg.scheme, info, np.random.default_rng([cfg.seed, 1]))
+    learner = DQN(cfg.dqn, info, cfg.gamma, cfg.total_steps, np.random.default_rng([cfg.seed, 0]))
+    return info, scheme, learner
+
+
+class _Episode:
+    """Per-env recorder of the running episode."""
+
+    def __init__(self) -> None:
+        self.obs: list[np.ndarray] = []
+        self.actions: list[int] = []
+        self.rewards: list[np.ndarray] = []
+
+    def add(self, obs: np.ndarray, action: int, reward: np.ndarray) -> None:
+        self.obs.append(obs)
+        self.actions.append(action)
+        self.rewards.append(reward)
+
+    def finish(self) -> Trajectory:
+        traj = Trajectory(np.stack(self.obs), np.asarray(self.actions, dtype=np.int64), np.stack(self.rewards))
+        self.__init__()
+        return traj
+
+
+def _balanced_return(scheme: RewardScheme, traj: Trajectory) -> float:
+    r = scheme.scalarize(torch.from_numpy(traj.obs), torch.from_numpy(traj.actions), torch.from_numpy(traj.rewards))
+    return float(r.sum())
+
+
+def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None = None) -> TrainResult:
+    """Train `cfg.learner` on `cfg.env` under `cfg.scheme` for `cfg.total_steps` env steps."""
+    log = log or (lambda metrics, step: None)
+    info, scheme, learner = build(cfg)
+    names = info.objective_names
+    venv = SyncVecEnv([lambda: make_env(cfg.env)] * cfg.n_envs)
+    obs, _ = venv.reset(seed=cfg.seed)
+    running = [_Episode() for _ in range(cfg.n_envs)]
+    recent_main: deque[float] = deque(maxlen=20)
+    window: dict[str, list[float]] = {}
+    env_steps = episodes = 0
+    start = last_log_time = last_progress = time.perf_counter()
+    last_log_steps = 0
+    try:
+        while env_steps < cfg.total_steps:
+            # 1. act in the envs with the learner's exploring policy
+            actions = learner.act(obs, env_steps)
+            step = venv.step(actions)
+            learner.storage.add(obs, actions, step.rewards, step.final_obs, step.terminated)
+            for i, ep in enumerate(running):
+                ep.add(obs[i], int(actions[i]), step.rewards[i])
+            obs = step.obs
+            before, env_steps = env_steps, env_steps + cfg.n_envs
+
+            # 2. finished episodes go to the scheme (OP-RL's trajectory buffer) and to tracking
+            for i in np.flatnonzero(step.terminated | step.truncated):
+                traj = running[i].finish()
+                scheme.observe_episode(traj)
+                totals = traj.rewards.sum(axis=0)
+                episodes += 1
+                recent_main.append(float(totals[0]))
+                ep_metrics = {f"rollout/{n}": float(v) for n, v in zip(names, totals, strict=True)}
+                ep_metrics["rollout/ep_len"] = float(len(traj.actions))
+                ep_metrics["rollout/balanced_return"] = _balanced_return(scheme, traj)
+                log(ep_metrics, env_steps)
+
+            # 3. balance: OP-RL's WeightUpdate phase once its buffer holds M trajectories
+            if scheme.ready():
+                log(scheme.update(), env_steps)
+
+            # 4. learn: the learner's own schedule, on batches scalarised with the current weights
+            for _ in range(learner.updates_due(before, env_steps)):
+                for key, value in learner.update(learner.next_batch(), scheme).items():
+                    window.setdefault(key, []).append(value)
+
+            # 5. periodic learner metrics and progress
+            now = time.perf_counter()
+            if env_steps - last_log_steps >= cfg.log_interval or env_steps >= cfg.total_steps:
+                metrics = {k: float(np.mean(v)) for k, v in window.items()}
+                metrics["rollout/epsilon"] = learner.epsilon(env_steps)
+                metrics["perf/sps"] = (env_steps - last_log_steps) / max(now - last_log_time, 1e-9)
+                log(metrics, env_steps)
+                window.clear()
+                last_log_steps, last_log_time = env_steps, now
+            if progress and (now - last_progress > 0.25 or env_steps >= cfg.total_steps):
+                main = float(np.mean(recent_main)) if recent_main else 0.0
+                progress({"env_steps": env_steps, "total_steps": cfg.total_steps, "episodes": episodes, "main": main, "main_name": names[0]})
+                last_progress = now
+    finally:
+        venv.close()
+    wall = time.perf_counter() - start
+    evaluation = evaluate(cfg, info, learner, scheme, cfg.eval_episodes)
+    return TrainResult(env_steps, episodes, wall, info, learner, scheme, evaluation)
+
+
+def evaluate(cfg: RunConfig, info: EnvInfo, learner: DQN, scheme: RewardScheme, episodes: int) -> EvalResult:
+    """Greedy episodes (no exploration); returns per-objective means and a step-by-step trace."""
+    env = make_env(cfg.env)
+    names = info.objective_names
+    rows: list[dict[str, Any]] = []
+    totals, lengths, balanced = [], [], []
+    try:
+        for episode in range(episodes):
+            obs, state = env.reset(seed=cfg.seed + 10_000 + episode)
+            done, t, ret_w = False, 0, 0.0
+            total = np.zeros(info.reward_dim)
+            while not done:
+                action = int(learner.act(obs[None], None)[0])
+                with torch.no_grad():
+                    w = scheme.weights(torch.from_numpy(obs[None]), torch.tensor([action]))[0].numpy()
+                next_obs, reward, term, trunc, next_state = env.step(action)
+                row = {"episode": episode, "step": t, **_scalars(state), "action": action}
+                row.update({f"w_{n}": float(v) for n, v in zip(names, w, strict=True)})
+                row.update({f"r_{n}": float(v) for n, v in zip(names, reward, strict=True)})
+                rows.append(row)
+                total += reward
+                ret_w += float(np.dot(w, reward))
+                obs, state, done, t = next_obs, next_state, term or trunc, t + 1
+            totals.append(total)
+            lengths.append(t)
+            balanced.append(ret_w)
+    finally:
+        env.close()
+    mean = np.mean(totals, axis=0)
+    metrics = {f"eval/{n}": float(v) for n, v in zip(names, mean, strict=True)}
+    metrics["eval/ep_len"] = float(np.mean(lengths))
+    metrics["eval/balanced_return"] = float(np.mean(balanced))
+    return EvalResult(metrics, pd.DataFrame(rows))
+
+
+def _scalars(info: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in info.items() if np.isscalar(v)}
