@@ -7,13 +7,17 @@ import sys
 from pathlib import Path
 from typing import Annotated, Any
 
-import click
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from oprl_cli.config import ConfigError, parse_set, resolve
+
+try:  # recent Typer vendors its own copy of click
+    from typer._click.exceptions import NoArgsIsHelpError, UsageError
+except ImportError:  # pragma: no cover
+    from click.exceptions import NoArgsIsHelpError, UsageError
 
 app = typer.Typer(
     add_completion=False,
@@ -109,7 +113,7 @@ def _summary(cfg, outcome, uri: str) -> None:
     table.add_column("value", justify="right")
     for key, value in outcome.evaluation.metrics.items():
         table.add_row(key, f"{value:.3g}")
-    env = make_env(cfg.env).unwrapped
+    env = make_env(cfg).unwrapped
     if hasattr(env, "solve_optimal"):
         best, _ = env.solve_optimal()
         table.add_row(f"DP optimum ({env.objective_names[0]})", str(best))
@@ -154,11 +158,14 @@ def main() -> None:
     """Console entry point: usage errors become one line on stderr with exit code 2."""
     try:
         code = app(standalone_mode=False)
-    except click.UsageError as exc:
+    except NoArgsIsHelpError:
+        app(["--help"], standalone_mode=False)
+        sys.exit(0)
+    except UsageError as exc:
         err.print(f"error: {exc.format_message()}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(2)
-    except click.Abort:
+    except typer.Abort:
         sys.exit(130)
-    except click.exceptions.Exit as exc:
+    except typer.Exit as exc:
         sys.exit(exc.exit_code)
     sys.exit(code if isinstance(code, int) else 0)

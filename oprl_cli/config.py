@@ -38,6 +38,43 @@ def _require(ok: bool, path: str, message: str) -> None:
 
 
 @dataclass(frozen=True)
+class DeliveryConfig:
+    """Constructor settings of the charging & delivery game (`envs/delivery.py`); defaults = the paper's."""
+
+    size: int = 5
+    """Grid side."""
+    station: tuple[int, ...] = (0, 4)
+    """Charging station cell (row, col); row 0 is the top."""
+    start: tuple[int, ...] = (0, 0)
+    """Agent's start cell."""
+    packages: tuple[tuple[int, ...], ...] = (
+        (1, 4), (4, 0), (2, 0), (4, 4), (0, 2), (4, 3), (0, 0), (4, 2), (2, 4), (4, 1), (3, 3), (2, 0),
+    )  # fmt: skip
+    """Package cells in order of appearance (Appendix C-A)."""
+    capacity: int = 20
+    """Battery capacity (starts full)."""
+    charge_amount: int = 20
+    """Battery units per charge."""
+    charge_ticks: int = 5
+    """Extra ticks a charge takes."""
+    max_ticks: int = 100
+    """Ticks before truncation."""
+
+    def validate(self, path: str) -> None:
+        cells = [self.station, self.start, *self.packages]
+        _require(all(len(c) == 2 for c in cells), path, "station, start and packages are (row, col) pairs")
+        _require(
+            all(0 <= v < self.size for c in cells for v in c),
+            path,
+            f"every cell must lie on the {self.size}x{self.size} grid",
+        )
+        for name in ("size", "capacity", "charge_amount", "max_ticks"):
+            _require(getattr(self, name) >= 1, f"{path}.{name}", f"must be >= 1, got {getattr(self, name)}")
+        _require(self.charge_ticks >= 0, f"{path}.charge_ticks", "must be >= 0")
+        _require(len(self.packages) >= 1, f"{path}.packages", "needs at least one package")
+
+
+@dataclass(frozen=True)
 class DQNConfig:
     """Deep Q-learning (Sec. VI-B, Appendix C-A): MLP, target network, epsilon-greedy."""
 
@@ -152,6 +189,8 @@ class RunConfig:
 
     env: str = "delivery"
     """Environment name (see `oprl_cli.registry`)."""
+    delivery: DeliveryConfig = field(default_factory=DeliveryConfig)
+    """Settings of the charging & delivery game (env `delivery`)."""
     scheme: SchemeConfig = field(default_factory=SchemeConfig)
     """The reward scheme."""
     learner: str = "dqn"
@@ -183,6 +222,7 @@ class RunConfig:
             value = getattr(self, name)
             _require(value >= 1, name, f"must be >= 1, got {value}")
         _require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+        self.delivery.validate("delivery")
         self.scheme.validate("scheme")
         self.dqn.validate("dqn")
 
@@ -244,7 +284,7 @@ def _coerce(value: Any, hint: Any, path: str, source: str) -> Any:
     if origin is tuple:
         item = typing.get_args(hint)[0]
         if not isinstance(value, list | tuple):
-            raise ConfigError(f"{source}{path}: expected a list of {item.__name__}, got {value!r}")
+            raise ConfigError(f"{source}{path}: expected a list, got {value!r}")
         return tuple(_coerce(v, item, f"{path}[{i}]", source) for i, v in enumerate(value))
     if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
         return float(value)
@@ -252,7 +292,7 @@ def _coerce(value: Any, hint: Any, path: str, source: str) -> Any:
         return value
     if hint in (str, bool) and type(value) is hint:
         return value
-    raise ConfigError(f"{source}{path}: expected {hint.__name__}, got {value!r}")
+    raise ConfigError(f"{source}{path}: expected {getattr(hint, '__name__', hint)}, got {value!r}")
 
 
 def build(cls: type, data: dict[str, Any], prefix: str = "", source: str = "") -> Any:
@@ -368,6 +408,9 @@ def resolve(
         data = merge(data, layer)
     cfg = build(RunConfig, data)
     cfg.validate()
+    from oprl_cli.registry import check_config  # imports gymnasium and the envs
+
+    check_config(cfg)
     return cfg
 
 

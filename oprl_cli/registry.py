@@ -2,27 +2,32 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 
 import envs  # noqa: F401  (registers the oprl/* ids, also in spawned workers)
 
+if TYPE_CHECKING:
+    from oprl_cli.config import RunConfig
+
 
 @dataclass(frozen=True)
 class EnvSpec:
-    """A named environment: its Gymnasium id and the learner that suits it by default."""
+    """A named environment: its Gymnasium id, the RunConfig field holding its constructor settings,
+    and the learner that suits it by default."""
 
     name: str
     gym_id: str
+    settings_field: str
     learner: str
-    kwargs: tuple[tuple[str, Any], ...] = ()
 
 
 ENV_SPECS: dict[str, EnvSpec] = {
-    "delivery": EnvSpec("delivery", "oprl/ChargingDelivery-v0", learner="dqn"),
+    "delivery": EnvSpec("delivery", "oprl/ChargingDelivery-v0", settings_field="delivery", learner="dqn"),
 }
 
 
@@ -36,10 +41,12 @@ class EnvInfo(NamedTuple):
     feature_names: tuple[str, ...]
 
 
-def make_env(name: str) -> gym.Env:
-    spec = ENV_SPECS[name]
+def make_env(cfg: RunConfig) -> gym.Env:
+    """Build `cfg.env` with its constructor settings from `cfg`."""
+    spec = ENV_SPECS[cfg.env]
+    kwargs = dataclasses.asdict(getattr(cfg, spec.settings_field))
     # The passive checker expects scalar rewards; ours are vectors (MO-Gymnasium convention).
-    return gym.make(spec.gym_id, disable_env_checker=True, **dict(spec.kwargs))
+    return gym.make(spec.gym_id, disable_env_checker=True, **kwargs)
 
 
 def env_info(env: gym.Env) -> EnvInfo:
@@ -55,6 +62,21 @@ def feature(obs: Any, info: EnvInfo, name: str) -> Any:
         raise KeyError(f"the environment has no feature {name!r}; it has {', '.join(info.feature_names)}")
     vec = obs["features"] if isinstance(obs, dict) else obs
     return vec[..., info.feature_names.index(name)]
+
+
+def check_config(cfg: RunConfig) -> EnvInfo:
+    """Checks that need the environment itself: it builds, and fixed weights match its objectives."""
+    from oprl_cli.config import ConfigError
+
+    try:
+        env = make_env(cfg)
+    except ValueError as exc:
+        raise ConfigError(f"{ENV_SPECS[cfg.env].settings_field}: {exc}") from None
+    info = env_info(env)
+    env.close()
+    if cfg.scheme.name == "fixed":
+        check_weights(cfg.scheme.weights, info)
+    return info
 
 
 def check_weights(weights: tuple[float, ...], info: EnvInfo) -> None:

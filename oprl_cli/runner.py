@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-
 from oprl_cli.balance import has_network
 from oprl_cli.config import RunConfig, from_toml
 from oprl_cli.tracking import RunHandle, Tracker

@@ -8,7 +8,9 @@ call per point costs ~5.6 ms here; batches are ~60x cheaper).
 
 from __future__ import annotations
 
+import fcntl
 import io
+import logging
 import math
 import os
 import subprocess
@@ -29,6 +31,9 @@ from mlflow.entities import Metric, Param, RunTag  # noqa: E402
 from mlflow.exceptions import MlflowException  # noqa: E402
 from mlflow.tracking import MlflowClient  # noqa: E402
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME  # noqa: E402
+
+logging.getLogger("mlflow").setLevel(logging.WARNING)
+logging.getLogger("alembic").setLevel(logging.WARNING)
 
 _MAX_METRICS_PER_BATCH = 1000
 _MAX_PARAMS_PER_BATCH = 100
@@ -73,7 +78,15 @@ class Tracker:
                 store.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
                 raise ConfigError(f"tracking store {store}: cannot create it ({exc.strerror})") from None
-        self.client = MlflowClient(tracking_uri=self.uri)
+        if store is None:
+            self.client = MlflowClient(tracking_uri=self.uri)
+            return
+        # Two processes creating a fresh SQLite store at once race on the schema migration:
+        # serialise the first touch of the store across processes.
+        with open(store / ".init.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self.client = MlflowClient(tracking_uri=self.uri)
+            self.client.search_experiments(max_results=1)
 
     def experiment_id(self, name: str) -> str:
         """Get or create the experiment (one per env)."""

@@ -50,7 +50,7 @@ def build(cfg: RunConfig) -> tuple[EnvInfo, RewardScheme, DQN]:
     """Seed torch and build the scheme and the learner for `cfg` (also used by `oprl eval`)."""
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
-    probe = make_env(cfg.env)
+    probe = make_env(cfg)
     info = env_info(probe)
     probe.close()
     scheme = make_scheme(cfg.scheme, info, np.random.default_rng([cfg.seed, 1]))
@@ -87,7 +87,7 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
     log = log or (lambda metrics, step: None)
     info, scheme, learner = build(cfg)
     names = info.objective_names
-    venv = SyncVecEnv([lambda: make_env(cfg.env)] * cfg.n_envs)
+    venv = SyncVecEnv([lambda: make_env(cfg)] * cfg.n_envs)
     obs, _ = venv.reset(seed=cfg.seed)
     running = [_Episode() for _ in range(cfg.n_envs)]
     recent_main: deque[float] = deque(maxlen=20)
@@ -149,7 +149,7 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
 
 def evaluate(cfg: RunConfig, info: EnvInfo, learner: DQN, scheme: RewardScheme, episodes: int) -> EvalResult:
     """Greedy episodes (no exploration); returns per-objective means and a step-by-step trace."""
-    env = make_env(cfg.env)
+    env = make_env(cfg)
     names = info.objective_names
     rows: list[dict[str, Any]] = []
     totals, lengths, balanced = [], [], []

@@ -1,0 +1,34 @@
+"""Shared fixtures: tiny configurations of the real components."""
+
+from pathlib import Path
+
+import pytest
+
+from oprl_cli.config import resolve
+
+ROOT = Path(__file__).resolve().parent.parent
+EXPERIMENTS = ROOT / "experiments.toml"
+
+# A 3x3 game whose optimum (3 deliveries, found by the DP solver) needs no charging.
+TINY_GAME = {
+    "delivery.size": 3,
+    "delivery.station": [0, 2],
+    "delivery.start": [0, 0],
+    "delivery.packages": [[2, 2], [0, 0], [2, 0]],
+    "delivery.capacity": 30,
+    "delivery.charge_amount": 30,
+    "delivery.max_ticks": 30,
+}
+
+
+def tiny(**overrides):
+    """A resolved config on the tiny game with a small budget."""
+    base = {**TINY_GAME, "total_steps": 3000, "dqn.learning_starts": 300, "log_interval": 500}
+    return resolve("delivery", "quick", {**base, **overrides}, EXPERIMENTS)
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch):
+    """A fresh local SQLite MLflow store; returns its tracking URI."""
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    return f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"

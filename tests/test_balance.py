@@ -1,0 +1,76 @@
+"""Reward schemes: fixed and dynamic weights, the elitist buffer, and the learned weight net."""
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from oprl_cli.balance import Trajectory, make_scheme
+from oprl_cli.balance.buffer import TrajectoryBuffer
+from oprl_cli.config import OPRLConfig, SchemeConfig
+from oprl_cli.registry import EnvInfo
+
+DELIVERY = EnvInfo(
+    spaces.Box(np.array([0, 0, -1, 0], np.float32), np.array([24, 20, 24, 100], np.float32)),
+    spaces.Discrete(4),
+    2,
+    ("deliveries", "charges"),
+    ("cell", "battery", "package", "charges"),
+)
+
+
+def obs_with_battery(*levels):
+    return torch.tensor([[0.0, b, 9.0, 0.0] for b in levels])
+
+
+def test_main_only_and_fixed_weights_scalarize():
+    rewards = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    obs, actions = obs_with_battery(5, 5, 5), torch.zeros(3, dtype=torch.long)
+    main = make_scheme(SchemeConfig(name="main"), DELIVERY, np.random.default_rng(0))
+    assert main.scalarize(obs, actions, rewards).tolist() == [1.0, 0.0, 1.0]
+    fixed = make_scheme(SchemeConfig(name="fixed", weights=(0.7, 0.3)), DELIVERY, np.random.default_rng(0))
+    assert fixed.scalarize(obs, actions, rewards).tolist() == pytest.approx([0.7, 0.3, 1.0])
+
+
+def test_eq10_switches_on_the_battery_threshold():
+    scheme = make_scheme(SchemeConfig(name="dynamic", delta=9), DELIVERY, np.random.default_rng(0))
+    w = scheme.weights(obs_with_battery(12, 9, 8, 0), torch.zeros(4, dtype=torch.long))
+    assert w.tolist() == [[1, -1], [1, -1], [-1, 1], [-1, 1]]  # battery >= delta: deliver, else charge
+    r = scheme.scalarize(obs_with_battery(12, 3), torch.zeros(2, dtype=torch.long), torch.tensor([[0.0, 1.0], [0.0, 1.0]]))
+    assert r.tolist() == [-1.0, 1.0]  # charging is punished at high battery, rewarded at low
+
+
+def traj(main: float, aux: float, length: int = 10, seed: int = 0) -> Trajectory:
+    rng = np.random.default_rng(seed)
+    rewards = np.zeros((length, 2), np.float32)
+    rewards[: int(main), 0] = 1
+    rewards[length - int(aux) :, 1] = 1
+    obs = rng.uniform(0, 20, size=(length, 4)).astype(np.float32)
+    return Trajectory(obs, rng.integers(0, 4, size=length), rewards)
+
+
+def test_buffer_retains_the_best_k_under_op_pareto():
+    buf = TrajectoryBuffer(capacity=6)
+    for main, aux in [(1, 0), (4, 0), (2, 5), (4, 1), (0, 9), (3, 3)]:
+        buf.add(traj(main, aux))
+    assert buf.full
+    buf.retain(3)
+    assert sorted(r.tolist() for r in buf.returns) == [[3, 3], [4, 0], [4, 1]]
+    # only rewarding transitions are kept; return vectors are exact
+    assert all(len(rows[0]) == int(np.count_nonzero(np.any(rows[2] != 0, axis=1))) for rows in buf.rows)
+
+
+def test_weight_net_outputs_a_simplex_and_learns_a_planted_ordering():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    cfg = OPRLConfig(capacity=120, retain=60, weight_updates=400, pair_batch=64, learning_rate=3e-3)
+    scheme = make_scheme(SchemeConfig(name="oprl", oprl=cfg), DELIVERY, rng)
+    for i in range(cfg.capacity):
+        main, aux = rng.integers(0, 6), rng.integers(0, 6)
+        scheme.observe_episode(traj(main, aux, length=12, seed=i))
+    assert scheme.ready()
+    w = scheme.weights(obs_with_battery(1, 19), torch.tensor([0, 3]))
+    assert torch.all(w >= 0) and torch.allclose(w.sum(-1), torch.ones(2))
+    metrics = scheme.update()
+    assert metrics["balancer/pair_accuracy"] >= 0.95
+    assert len(scheme.buffer) == cfg.retain and not scheme.ready()

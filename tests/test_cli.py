@@ -1,0 +1,126 @@
+"""The CLI end to end on tiny budgets, asserting what the MLflow store holds afterwards."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from conftest import EXPERIMENTS, ROOT, TINY_GAME
+from mlflow.tracking import MlflowClient
+from typer.testing import CliRunner
+
+from oprl_cli.cli import app
+
+ANSI = re.compile(r"\x1b\[[0-9;]*m")
+TINY_SETS = [f"{k}={v}".replace(" ", "") for k, v in TINY_GAME.items()] + [
+    "total_steps=2500",
+    "dqn.learning_starts=200",
+    "log_interval=500",
+    "scheme.oprl.capacity=20",
+    "scheme.oprl.retain=10",
+    "scheme.oprl.weight_updates=20",
+]
+
+
+def train_args(store, *extra):
+    args = ["train", "--tracking-uri", store, "--experiments", str(EXPERIMENTS), *extra]
+    for item in TINY_SETS:
+        args += ["--set", item]
+    return args
+
+
+def runs(store):
+    client = MlflowClient(store)
+    exp = client.get_experiment_by_name("oprl-delivery")
+    return client, ([] if exp is None else client.search_runs([exp.experiment_id]))
+
+
+def test_help_lists_commands():
+    result = CliRunner().invoke(app, ["--help"])
+    text = ANSI.sub("", result.output)
+    assert result.exit_code == 0 and "train" in text and "eval" in text
+
+
+def test_train_oprl_records_everything_in_mlflow(store):
+    result = CliRunner().invoke(app, train_args(store, "--scheme", "oprl", "--seed", "1"))
+    assert result.exit_code == 0, result.output
+    assert f"mlflow ui --backend-store-uri {store}" in result.output
+    client, found = runs(store)
+    assert len(found) == 1
+    run = found[0]
+    assert run.info.status == "FINISHED"
+    assert run.info.run_name == "delivery__oprl__M20-K10__s1"
+    tags = run.data.tags
+    assert tags["env"] == "delivery" and tags["scheme"] == "oprl" and tags["seed"] == "1"
+    assert tags["setting"] == "M20-K10" and len(tags["config_hash"]) == 16 and "git_commit" in tags
+    params = run.data.params
+    assert params["scheme.oprl.capacity"] == "20" and params["gamma"] == "0.95" and params["total_steps"] == "2500"
+    metrics = run.data.metrics
+    for key in ("rollout/deliveries", "rollout/charges", "rollout/ep_len", "rollout/balanced_return", "train/loss",
+                "rollout/epsilon", "perf/sps", "balancer/loss", "balancer/pair_accuracy", "eval/deliveries", "eval/charges"):
+        assert key in metrics, key
+    history = client.get_metric_history(run.info.run_id, "rollout/deliveries")
+    steps = [m.step for m in history]
+    assert len(history) > 10 and steps == sorted(steps) and steps[-1] <= 2500  # step = env steps
+    assert len(client.get_metric_history(run.info.run_id, "balancer/pair_accuracy")) >= 2
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"config.toml", "command.txt", "policy.pt", "weight_net.pt", "eval_trace.csv"} <= artifacts
+    local = Path(client.download_artifacts(run.info.run_id, "eval_trace.csv"))
+    trace = pd.read_csv(local)
+    for col in ("tick", "cell", "battery", "action", "deliveries", "charges", "w_deliveries", "w_charges"):
+        assert col in trace.columns
+    assert (trace["w_deliveries"] + trace["w_charges"]).round(5).eq(1).all()
+    assert trace["r_deliveries"].sum() == metrics["eval/deliveries"]
+
+
+def test_eval_reloads_the_policy_and_logs_to_the_same_run(store):
+    assert CliRunner().invoke(app, train_args(store, "--scheme", "dynamic", "--delta", "5")).exit_code == 0
+    client, (run,) = runs(store)
+    result = CliRunner().invoke(app, ["eval", run.info.run_id, "--episodes", "2", "--tracking-uri", store])
+    assert result.exit_code == 0, result.output
+    history = client.get_metric_history(run.info.run_id, "eval/deliveries")
+    assert len(history) == 2 and history[0].value == history[1].value  # deterministic game, same policy
+    assert "eval/trace_2ep.csv" in {a.path for a in client.list_artifacts(run.info.run_id, "eval")}
+
+
+def oprl_cli(*args, env=None):
+    return subprocess.run(
+        [sys.executable, "-c", "from oprl_cli.cli import main; main()", *args],
+        capture_output=True, text=True, cwd=ROOT, env={**os.environ, **(env or {})}, timeout=120,
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--env", "mars"], "unknown env 'mars'; allowed: delivery"),
+        (["--scheme", "magic"], "unknown scheme 'magic'; allowed: main, fixed, dynamic, oprl"),
+        (["--scheme", "fixed", "--weights", "0.2,0.3,0.5"], "got 3 weights"),
+        (["--scheme", "fixed", "--weights", "0.2,abc"], "--weights '0.2,abc': expected comma-separated numbers"),
+        (["--set", "total_steps"], "expected path=value"),
+        (["--set", "total_steps=0"], "total_steps: must be >= 1, got 0"),
+        (["--set", "total_steps=-10"], "total_steps: must be >= 1, got -10"),
+        (["--scheme", "oprl", "--set", "scheme.oprl.retain=500"], "K must be < M"),
+        (["--set", "dqn.batch_sise=3"], "did you mean 'dqn.batch_size'"),
+        (["--gamma", "abc"], "Invalid value for '--gamma'"),
+        (["--budget", "huge"], "unknown budget 'huge'"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, args, needle):
+    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    proc = oprl_cli("train", "--tracking-uri", store, *args)
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert not (tmp_path / "mlruns").exists()  # no store, so no run
+
+
+def test_eval_of_an_unknown_run_id_is_one_line(store):
+    CliRunner().invoke(app, train_args(store, "--set", "total_steps=300"))  # make the store exist
+    proc = oprl_cli("eval", "0123456789abcdef", "--tracking-uri", store)
+    assert proc.returncode == 2 and proc.stderr.strip().startswith("error: unknown run id '0123456789abcdef'")
+    assert "Traceback" not in proc.stderr

@@ -1,0 +1,93 @@
+"""Config resolution and validation: every bad value gets a ConfigError naming it."""
+
+import pytest
+from conftest import EXPERIMENTS
+
+from oprl_cli.config import ConfigError, RunConfig, from_toml, parse_set, resolve
+
+
+def test_budget_then_overrides_win():
+    cfg = resolve("delivery", "paper", {"scheme.name": "oprl", "gamma": 0.9, "scheme.oprl.retain": 100}, EXPERIMENTS)
+    assert cfg.total_steps == 400_000 and cfg.budget == "paper"
+    assert cfg.gamma == 0.9 and cfg.scheme.oprl.retain == 100 and cfg.scheme.oprl.capacity == 300
+    assert cfg.run_name == "delivery__oprl__M300-K100__s0"
+    assert from_toml(cfg.to_toml()) == cfg
+
+
+def test_run_names_and_config_hash():
+    main = resolve("delivery", "quick", {}, EXPERIMENTS)
+    assert main.run_name == "delivery__main__gamma0.95__s0"
+    fixed = resolve("delivery", "quick", {"scheme.name": "fixed", "scheme.weights": (0.7, 0.3), "seed": 2}, EXPERIMENTS)
+    assert fixed.run_name == "delivery__fixed__w0.7-0.3__s2"
+    assert main.config_hash != fixed.config_hash
+    assert main.config_hash == resolve("delivery", "quick", {}, EXPERIMENTS).config_hash
+
+
+@pytest.mark.parametrize(
+    ("item", "expected"),
+    [
+        ("dqn.batch_size=128", ("dqn.batch_size", 128)),
+        ("dqn.learning_rate=3e-4", ("dqn.learning_rate", 3e-4)),
+        ("scheme.name=oprl", ("scheme.name", "oprl")),
+        ("dqn.hidden=[64, 64]", ("dqn.hidden", [64, 64])),
+    ],
+)
+def test_parse_set(item, expected):
+    assert parse_set(item) == expected
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"scheme.name": "magic"}, "unknown scheme 'magic'; allowed: main, fixed, dynamic, oprl"),
+        ({"scheme.name": "oprl", "scheme.oprl.retain": 400}, "K must be < M"),
+        ({"gamma": 1.5}, "gamma: must be in (0, 1], got 1.5"),
+        ({"gamma": 0.0}, "gamma: must be in (0, 1]"),
+        ({"total_steps": 0}, "total_steps: must be >= 1, got 0"),
+        ({"total_steps": -5}, "total_steps: must be >= 1, got -5"),
+        ({"scheme.delta": -1.0}, "scheme.delta: must be >= 0"),
+        ({"scheme.name": "fixed", "scheme.weights": (0.2, 0.3, 0.5)}, "got 3 weights [0.2, 0.3, 0.5], the env has 2 objectives"),
+        ({"scheme.name": "fixed"}, "the fixed scheme needs weights"),
+        ({"dqn.batch_size": "big"}, "dqn.batch_size: expected int, got 'big'"),
+        ({"dqn.exploration_final_eps": 0.0}, "exploration_final_eps: must be in (0, 1]"),
+        ({"delivery.station": [7, 7]}, "every cell must lie on the 5x5 grid"),
+    ],
+)
+def test_bad_values_are_named(overrides, message):
+    with pytest.raises(ConfigError) as exc:
+        resolve("delivery", "quick", overrides, EXPERIMENTS)
+    assert message in str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+def test_unknown_key_suggests_the_closest():
+    with pytest.raises(ConfigError, match=r"unknown key 'dqn.batch_sise'; did you mean 'dqn.batch_size'\?"):
+        parse_set("dqn.batch_sise=3")
+    with pytest.raises(ConfigError, match="expected path=value"):
+        parse_set("dqn.batch_size")
+
+
+def test_unknown_env_and_budget():
+    with pytest.raises(ConfigError, match="unknown env 'doom2'; allowed: delivery"):
+        resolve("doom2", "quick", {}, EXPERIMENTS)
+    with pytest.raises(ConfigError, match="unknown budget 'huge' for env 'delivery'; allowed: quick, paper"):
+        resolve("delivery", "huge", {}, EXPERIMENTS)
+
+
+def test_experiments_file_errors_name_the_file_and_line(tmp_path):
+    bad = tmp_path / "experiments.toml"
+    bad.write_text("[delivery.budgets.quick]\ntotal_steps = = 3\n")
+    with pytest.raises(ConfigError, match=r"experiments.toml: TOML syntax error: .*line 2"):
+        resolve("delivery", "quick", {}, bad)
+    bad.write_text("[delivery.budgets.quick]\ntotal_stepz = 3\n")
+    with pytest.raises(ConfigError, match=r"\[delivery.budgets.quick\] unknown key 'total_stepz'; did you mean 'total_steps'"):
+        resolve("delivery", "quick", {}, bad)
+    bad.write_text("[delivery.budgets.quick]\ntotal_steps = 'many'\n")
+    with pytest.raises(ConfigError, match="total_steps: expected int, got 'many'"):
+        resolve("delivery", "quick", {}, bad)
+
+
+def test_defaults_are_the_papers():
+    cfg = RunConfig()
+    assert cfg.gamma == 0.95 and cfg.dqn.hidden == (100, 50)
+    assert (cfg.scheme.oprl.capacity, cfg.scheme.oprl.retain) == (300, 150)

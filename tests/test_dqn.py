@@ -1,0 +1,50 @@
+"""DQN: hand-computed TD targets (bootstrap on truncation, not termination) and learnability."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import tiny
+
+from oprl_cli.buffers import ReplaySamples
+from oprl_cli.registry import make_env
+from oprl_cli.trainer import build, train
+
+
+def test_td_target_bootstraps_on_truncation_but_not_termination():
+    cfg = tiny(gamma=0.5)
+    _, scheme, dqn = build(cfg)
+    obs = torch.tensor([[0.0, 30, 8, 0], [0.0, 30, 8, 0]])
+    next_obs = torch.tensor([[1.0, 29, 8, 0], [1.0, 29, 8, 0]])
+    batch = ReplaySamples(obs, torch.tensor([3, 3]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), next_obs, torch.tensor([0.0, 1.0]))
+    with torch.no_grad():
+        next_max = dqn.target(next_obs).max(-1).values
+        q = dqn.q(obs)[:, 3]
+    expected = torch.nn.functional.smooth_l1_loss(q, torch.tensor([1.0 + 0.5 * next_max[0].item(), 1.0]))
+    metrics = dqn.update(batch, scheme)
+    assert abs(metrics["train/loss"] - expected.item()) < 1e-6
+
+
+def test_epsilon_decays_linearly_to_a_positive_floor():
+    cfg = tiny(total_steps=1000)
+    _, _, dqn = build(cfg)
+    assert dqn.epsilon(0) == 1.0
+    assert dqn.epsilon(150) == pytest.approx(1.0 - 0.5 * 0.95)  # half-way through 0.3 * 1000 steps
+    assert dqn.epsilon(10**9) == pytest.approx(cfg.dqn.exploration_final_eps) and cfg.dqn.exploration_final_eps > 0
+
+
+def test_dqn_learns_the_tiny_game_to_its_dp_optimum():
+    cfg = tiny(total_steps=6000, gamma=0.9, **{"dqn.exploration_fraction": 0.5})
+    optimum, _ = make_env(cfg).unwrapped.solve_optimal()
+    assert optimum == 3
+    result = train(cfg)
+    assert result.evaluation.metrics["eval/deliveries"] == optimum
+
+
+def test_same_seed_same_result():
+    a, b = train(tiny(seed=3)), train(tiny(seed=3))
+    assert a.evaluation.trace.equals(b.evaluation.trace)
+    for (ka, va), (kb, vb) in zip(a.learner.q.state_dict().items(), b.learner.q.state_dict().items(), strict=True):
+        assert ka == kb and torch.equal(va, vb)
+    c = train(tiny(seed=4))
+    assert not all(torch.equal(x, y) for x, y in zip(a.learner.q.state_dict().values(), c.learner.q.state_dict().values(), strict=True))
+    assert np.isfinite(a.evaluation.metrics["eval/balanced_return"])
