@@ -130,7 +130,12 @@ class ChargingDeliveryEnv(gym.Env):
             package += 1
         terminated = package == len(self.packages) or (battery <= 0 and not charged)
         truncated = not terminated and tick >= self.max_ticks
-        return DeliveryState(tick, row, col, battery, package, charges), (int(delivered), int(charged)), terminated, truncated
+        return (
+            DeliveryState(tick, row, col, battery, package, charges),
+            (int(delivered), int(charged)),
+            terminated,
+            truncated,
+        )
 
     def observe(self, s: DeliveryState) -> np.ndarray:
         pkg = -1 if s.package == len(self.packages) else self._cell(*self.packages[s.package])

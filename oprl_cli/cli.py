@@ -30,7 +30,11 @@ err = Console(stderr=True)
 
 TrackingUri = Annotated[
     str | None,
-    typer.Option("--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [default: sqlite store under ./mlruns/]."),
+    typer.Option(
+        "--tracking-uri",
+        envvar="MLFLOW_TRACKING_URI",
+        help="MLflow tracking URI [default: sqlite store under ./mlruns/].",
+    ),
 ]
 
 
@@ -57,12 +61,16 @@ def _tracker(uri: str | None):
 def train(
     env: Annotated[str, typer.Option(help="Environment: delivery.")] = "delivery",
     scheme: Annotated[str, typer.Option(help="Reward scheme: main, fixed, dynamic, oprl.")] = "main",
-    weights: Annotated[str | None, typer.Option(help="fixed: one weight per objective, main first, e.g. 0.7,0.3.")] = None,
+    weights: Annotated[
+        str | None, typer.Option(help="fixed: one weight per objective, main first, e.g. 0.7,0.3.")
+    ] = None,
     delta: Annotated[float | None, typer.Option(help="dynamic: the threshold delta of eq. (10).")] = None,
     gamma: Annotated[float | None, typer.Option(help="Discount factor in (0, 1].")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
     budget: Annotated[str, typer.Option(help="Budget from experiments.toml: quick or paper.")] = "quick",
-    set_: Annotated[list[str] | None, typer.Option("--set", help="Override any setting: path=value (repeatable).")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override any setting: path=value (repeatable).")
+    ] = None,
     tracking_uri: TrackingUri = None,
     experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
 ) -> None:
@@ -118,7 +126,9 @@ def _summary(cfg, outcome, uri: str) -> None:
         best, _ = env.solve_optimal()
         table.add_row(f"DP optimum ({env.objective_names[0]})", str(best))
     table.add_row("env steps / episodes", f"{outcome.env_steps} / {outcome.episodes}")
-    table.add_row("wall time", f"{outcome.wall_seconds:.1f} s ({outcome.env_steps / outcome.wall_seconds:.0f} env steps/s)")
+    table.add_row(
+        "wall time", f"{outcome.wall_seconds:.1f} s ({outcome.env_steps / outcome.wall_seconds:.0f} env steps/s)"
+    )
     console.print(table)
     trace = outcome.evaluation.trace
     w_cols = [c for c in trace.columns if c.startswith("w_")]

@@ -134,8 +134,16 @@ class OPRLConfig:
     """Adam step size of the weight network."""
     hidden: tuple[int, ...] = (100, 50)
     """Hidden sizes: shaped like the policy net, with the action appended to the input (Appendix C)."""
+    initial_main_weight: float = 0.0
+    """If in (0, 1): the weight net starts at w_main = this value in every state (the rest shared
+    equally); 0 keeps PyTorch's random init (about 1/d each). Not in the paper."""
 
     def validate(self, path: str) -> None:
+        _require(
+            self.initial_main_weight == 0 or 0 < self.initial_main_weight < 1,
+            f"{path}.initial_main_weight",
+            f"must be 0 (random init) or in (0, 1), got {self.initial_main_weight}",
+        )
         for name in ("capacity", "retain", "weight_updates", "pair_batch"):
             value = getattr(self, name)
             _require(value >= 1, f"{path}.{name}", f"must be >= 1, got {value}")
@@ -164,8 +172,16 @@ class SchemeConfig:
     """`oprl` only: the balancer's settings."""
 
     def validate(self, path: str) -> None:
-        _require(self.name in SCHEME_NAMES, f"{path}.name", f"unknown scheme {self.name!r}; allowed: {', '.join(SCHEME_NAMES)}")
-        _require(self.rule in DYNAMIC_RULES, f"{path}.rule", f"unknown rule {self.rule!r}; allowed: {', '.join(DYNAMIC_RULES)}")
+        _require(
+            self.name in SCHEME_NAMES,
+            f"{path}.name",
+            f"unknown scheme {self.name!r}; allowed: {', '.join(SCHEME_NAMES)}",
+        )
+        _require(
+            self.rule in DYNAMIC_RULES,
+            f"{path}.rule",
+            f"unknown rule {self.rule!r}; allowed: {', '.join(DYNAMIC_RULES)}",
+        )
         _require(self.delta >= 0, f"{path}.delta", f"must be >= 0, got {self.delta}")
         if self.name == "fixed":
             _require(len(self.weights) > 0, f"{path}.weights", "the fixed scheme needs weights, e.g. --weights 0.7,0.3")
@@ -216,7 +232,11 @@ class RunConfig:
 
     def validate(self) -> None:
         _require(self.env in ENV_NAMES, "env", f"unknown env {self.env!r}; allowed: {', '.join(ENV_NAMES)}")
-        _require(self.learner in LEARNER_NAMES, "learner", f"unknown learner {self.learner!r}; allowed: {', '.join(LEARNER_NAMES)}")
+        _require(
+            self.learner in LEARNER_NAMES,
+            "learner",
+            f"unknown learner {self.learner!r}; allowed: {', '.join(LEARNER_NAMES)}",
+        )
         _require(0 < self.gamma <= 1, "gamma", f"must be in (0, 1], got {self.gamma}")
         for name in ("total_steps", "n_envs", "eval_episodes", "torch_threads", "log_interval"):
             value = getattr(self, name)
@@ -419,4 +439,3 @@ def from_toml(text: str) -> RunConfig:
     cfg = build(RunConfig, tomllib.loads(text))
     cfg.validate()
     return cfg
-

@@ -60,7 +60,10 @@ def execute(
         if has_network(result.scheme):
             handle.log_torch(result.scheme.net.state_dict(), "weight_net.pt")
         _log_evaluation(handle, result.evaluation, result.env_steps, "eval_trace.csv")
-        handle.log_metrics({"perf/wall_seconds": result.wall_seconds, "perf/mean_sps": result.env_steps / result.wall_seconds}, result.env_steps)
+        handle.log_metrics(
+            {"perf/wall_seconds": result.wall_seconds, "perf/mean_sps": result.env_steps / result.wall_seconds},
+            result.env_steps,
+        )
         handle.set_tags({"env_steps": str(result.env_steps)})
         handle.finish("FINISHED")
     except KeyboardInterrupt:
@@ -70,7 +73,9 @@ def execute(
         handle.set_tags({"error": f"{type(exc).__name__}: {exc}"})
         handle.finish("FAILED")
         raise
-    return RunOutcome(handle.run_id, cfg.run_name, result.env_steps, result.episodes, result.wall_seconds, result.evaluation)
+    return RunOutcome(
+        handle.run_id, cfg.run_name, result.env_steps, result.episodes, result.wall_seconds, result.evaluation
+    )
 
 
 def evaluate_run(tracker: Tracker, run_id: str, episodes: int) -> tuple[RunConfig, EvalResult, Any]:
@@ -85,6 +90,3 @@ def evaluate_run(tracker: Tracker, run_id: str, episodes: int) -> tuple[RunConfi
     step = int(run.data.tags.get("env_steps", cfg.total_steps))
     _log_evaluation(handle, evaluation, step, f"eval/trace_{episodes}ep.csv")
     return cfg, evaluation, run
-
-
-

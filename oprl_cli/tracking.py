@@ -174,4 +174,3 @@ class RunHandle:
         """Flush and end the run with MLflow status FINISHED, FAILED or KILLED."""
         self.flush()
         self.client.set_terminated(self.run_id, status=status)
-

@@ -138,7 +138,15 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
                 last_log_steps, last_log_time = env_steps, now
             if progress and (now - last_progress > 0.25 or env_steps >= cfg.total_steps):
                 main = float(np.mean(recent_main)) if recent_main else 0.0
-                progress({"env_steps": env_steps, "total_steps": cfg.total_steps, "episodes": episodes, "main": main, "main_name": names[0]})
+                progress(
+                    {
+                        "env_steps": env_steps,
+                        "total_steps": cfg.total_steps,
+                        "episodes": episodes,
+                        "main": main,
+                        "main_name": names[0],
+                    }
+                )
                 last_progress = now
     finally:
         venv.close()

@@ -36,7 +36,9 @@ def test_eq10_switches_on_the_battery_threshold():
     scheme = make_scheme(SchemeConfig(name="dynamic", delta=9), DELIVERY, np.random.default_rng(0))
     w = scheme.weights(obs_with_battery(12, 9, 8, 0), torch.zeros(4, dtype=torch.long))
     assert w.tolist() == [[1, -1], [1, -1], [-1, 1], [-1, 1]]  # battery >= delta: deliver, else charge
-    r = scheme.scalarize(obs_with_battery(12, 3), torch.zeros(2, dtype=torch.long), torch.tensor([[0.0, 1.0], [0.0, 1.0]]))
+    r = scheme.scalarize(
+        obs_with_battery(12, 3), torch.zeros(2, dtype=torch.long), torch.tensor([[0.0, 1.0], [0.0, 1.0]])
+    )
     assert r.tolist() == [-1.0, 1.0]  # charging is punished at high battery, rewarded at low
 
 

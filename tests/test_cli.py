@@ -59,8 +59,19 @@ def test_train_oprl_records_everything_in_mlflow(store):
     params = run.data.params
     assert params["scheme.oprl.capacity"] == "20" and params["gamma"] == "0.95" and params["total_steps"] == "2500"
     metrics = run.data.metrics
-    for key in ("rollout/deliveries", "rollout/charges", "rollout/ep_len", "rollout/balanced_return", "train/loss",
-                "rollout/epsilon", "perf/sps", "balancer/loss", "balancer/pair_accuracy", "eval/deliveries", "eval/charges"):
+    for key in (
+        "rollout/deliveries",
+        "rollout/charges",
+        "rollout/ep_len",
+        "rollout/balanced_return",
+        "train/loss",
+        "rollout/epsilon",
+        "perf/sps",
+        "balancer/loss",
+        "balancer/pair_accuracy",
+        "eval/deliveries",
+        "eval/charges",
+    ):
         assert key in metrics, key
     history = client.get_metric_history(run.info.run_id, "rollout/deliveries")
     steps = [m.step for m in history]
@@ -89,7 +100,11 @@ def test_eval_reloads_the_policy_and_logs_to_the_same_run(store):
 def oprl_cli(*args, env=None):
     return subprocess.run(
         [sys.executable, "-c", "from oprl_cli.cli import main; main()", *args],
-        capture_output=True, text=True, cwd=ROOT, env={**os.environ, **(env or {})}, timeout=120,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
+        timeout=120,
     )
 
 

@@ -46,7 +46,10 @@ def test_parse_set(item, expected):
         ({"total_steps": 0}, "total_steps: must be >= 1, got 0"),
         ({"total_steps": -5}, "total_steps: must be >= 1, got -5"),
         ({"scheme.delta": -1.0}, "scheme.delta: must be >= 0"),
-        ({"scheme.name": "fixed", "scheme.weights": (0.2, 0.3, 0.5)}, "got 3 weights [0.2, 0.3, 0.5], the env has 2 objectives"),
+        (
+            {"scheme.name": "fixed", "scheme.weights": (0.2, 0.3, 0.5)},
+            "got 3 weights [0.2, 0.3, 0.5], the env has 2 objectives",
+        ),
         ({"scheme.name": "fixed"}, "the fixed scheme needs weights"),
         ({"dqn.batch_size": "big"}, "dqn.batch_size: expected int, got 'big'"),
         ({"dqn.exploration_final_eps": 0.0}, "exploration_final_eps: must be in (0, 1]"),
@@ -80,7 +83,9 @@ def test_experiments_file_errors_name_the_file_and_line(tmp_path):
     with pytest.raises(ConfigError, match=r"experiments.toml: TOML syntax error: .*line 2"):
         resolve("delivery", "quick", {}, bad)
     bad.write_text("[delivery.budgets.quick]\ntotal_stepz = 3\n")
-    with pytest.raises(ConfigError, match=r"\[delivery.budgets.quick\] unknown key 'total_stepz'; did you mean 'total_steps'"):
+    with pytest.raises(
+        ConfigError, match=r"\[delivery.budgets.quick\] unknown key 'total_stepz'; did you mean 'total_steps'"
+    ):
         resolve("delivery", "quick", {}, bad)
     bad.write_text("[delivery.budgets.quick]\ntotal_steps = 'many'\n")
     with pytest.raises(ConfigError, match="total_steps: expected int, got 'many'"):

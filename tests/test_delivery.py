@@ -39,7 +39,7 @@ def test_gymnasium_env_checker_passes():
 
 def test_move_costs_one_battery_and_one_tick_and_border_bump_stays():
     env = ChargingDeliveryEnv()
-    (obs, r, term, trunc, info), = run(env, [UP])  # bump the top border at (0, 0)
+    ((obs, r, term, trunc, info),) = run(env, [UP])  # bump the top border at (0, 0)
     assert obs.tolist() == [0, 19, 9, 0] and r.tolist() == [0, 0] and not term and not trunc
     assert info["tick"] == 1
     obs, *_ = run(env, [DOWN])[0]
@@ -123,7 +123,15 @@ def brute_force(env: ChargingDeliveryEnv, allow_charging: bool = True) -> int:
 
 @pytest.mark.parametrize("allow_charging", [True, False])
 def test_dp_matches_brute_force_on_a_reduced_horizon(allow_charging):
-    env = ChargingDeliveryEnv(size=3, station=(0, 2), packages=((1, 2), (2, 0), (0, 1), (2, 2)), capacity=4, charge_amount=4, charge_ticks=1, max_ticks=8)
+    env = ChargingDeliveryEnv(
+        size=3,
+        station=(0, 2),
+        packages=((1, 2), (2, 0), (0, 1), (2, 2)),
+        capacity=4,
+        charge_amount=4,
+        charge_ticks=1,
+        max_ticks=8,
+    )
     best, actions = env.solve_optimal(allow_charging=allow_charging)
     assert best == brute_force(env, allow_charging)
     # the returned sequence achieves it

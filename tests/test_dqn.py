@@ -15,7 +15,9 @@ def test_td_target_bootstraps_on_truncation_but_not_termination():
     _, scheme, dqn = build(cfg)
     obs = torch.tensor([[0.0, 30, 8, 0], [0.0, 30, 8, 0]])
     next_obs = torch.tensor([[1.0, 29, 8, 0], [1.0, 29, 8, 0]])
-    batch = ReplaySamples(obs, torch.tensor([3, 3]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), next_obs, torch.tensor([0.0, 1.0]))
+    batch = ReplaySamples(
+        obs, torch.tensor([3, 3]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), next_obs, torch.tensor([0.0, 1.0])
+    )
     with torch.no_grad():
         next_max = dqn.target(next_obs).max(-1).values
         q = dqn.q(obs)[:, 3]
@@ -46,5 +48,8 @@ def test_same_seed_same_result():
     for (ka, va), (kb, vb) in zip(a.learner.q.state_dict().items(), b.learner.q.state_dict().items(), strict=True):
         assert ka == kb and torch.equal(va, vb)
     c = train(tiny(seed=4))
-    assert not all(torch.equal(x, y) for x, y in zip(a.learner.q.state_dict().values(), c.learner.q.state_dict().values(), strict=True))
+    assert not all(
+        torch.equal(x, y)
+        for x, y in zip(a.learner.q.state_dict().values(), c.learner.q.state_dict().values(), strict=True)
+    )
     assert np.isfinite(a.evaluation.metrics["eval/balanced_return"])

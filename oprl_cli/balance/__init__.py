@@ -20,7 +20,9 @@ def make_scheme(cfg: SchemeConfig, info: EnvInfo, rng: np.random.Generator) -> R
         check_weights(cfg.weights, info)
         return FixedWeights(cfg.weights)
     if cfg.name == "dynamic":
-        return DynamicRule(DYNAMIC_RULES[cfg.rule](cfg.delta), lambda obs, name: feature(obs, info, name), info.reward_dim)
+        return DynamicRule(
+            DYNAMIC_RULES[cfg.rule](cfg.delta), lambda obs, name: feature(obs, info, name), info.reward_dim
+        )
     if cfg.name == "oprl":
         from oprl_cli.balance.oprl import OPRL
 

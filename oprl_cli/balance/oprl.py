@@ -30,7 +30,13 @@ class OPRL(RewardScheme):
         self.cfg = cfg
         self.reward_dim = info.reward_dim
         self.rng = rng
-        self.net = WeightNet(info.observation_space, int(info.action_space.n), info.reward_dim, cfg.hidden)
+        self.net = WeightNet(
+            info.observation_space,
+            int(info.action_space.n),
+            info.reward_dim,
+            cfg.hidden,
+            initial_main_weight=cfg.initial_main_weight or None,
+        )
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate)
         self.buffer = TrajectoryBuffer(cfg.capacity)
         self.pending: list[Trajectory] = []  # episodes that ended after the buffer filled

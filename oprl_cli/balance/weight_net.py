@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -16,11 +17,26 @@ class WeightNet(nn.Module):
     """Shaped like the policy network with the (one-hot) action appended to the state
     (Appendix C-A); a softmax output keeps w_i in [0, 1] with sum_i w_i = 1 (eq. (4))."""
 
-    def __init__(self, obs_space: spaces.Space, n_actions: int, reward_dim: int, hidden: Sequence[int]):
+    def __init__(
+        self,
+        obs_space: spaces.Space,
+        n_actions: int,
+        reward_dim: int,
+        hidden: Sequence[int],
+        initial_main_weight: float | None = None,
+    ):
         super().__init__()
         self.n_actions = n_actions
         self.encoder, dim = obs_encoder(obs_space)
         self.head = mlp(dim + n_actions, hidden, reward_dim)
+        if initial_main_weight is not None and reward_dim > 1:
+            # Start from w = (p, (1-p)/(d-1), ...) in every state: the balanced reward begins close
+            # to the main reward and the learned comparisons move it from there.
+            last = self.head[-1]
+            nn.init.zeros_(last.weight)
+            bias = torch.zeros(reward_dim)
+            bias[0] = math.log(initial_main_weight * (reward_dim - 1) / (1 - initial_main_weight))
+            last.bias.data.copy_(bias)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         x = torch.cat([self.encoder(obs), F.one_hot(actions.long(), self.n_actions).float()], dim=-1)
