@@ -164,6 +164,43 @@ def eval_(
     console.print(table)
 
 
+@app.command()
+def runs(
+    env: Annotated[str, typer.Option(help="Environment: delivery.")] = "delivery",
+    budget: Annotated[str | None, typer.Option(help="Only runs of this budget.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Also write the listing and the per-setting summary as markdown.")] = None,
+    tracking_uri: TrackingUri = None,
+) -> None:
+    """List finished runs with their greedy evaluation, read from MLflow (never trains)."""
+    from oprl_cli.config import ENV_NAMES
+    from oprl_cli.report import runs_frame, summary_frame
+
+    if env not in ENV_NAMES:
+        raise fail(f"unknown env {env!r}; allowed: {', '.join(ENV_NAMES)}")
+    try:
+        tracker = _tracker(tracking_uri)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    frame = runs_frame(tracker, env, budget)
+    if frame.empty:
+        raise fail(f"no finished {env} runs{f' of budget {budget}' if budget else ''} in {tracker.uri}", 1)
+    from oprl_cli.config import RunConfig
+    from oprl_cli.registry import env_info, make_env
+
+    summary = summary_frame(frame, env_info(make_env(RunConfig(env=env))).objective_names)
+    console.print(frame.drop(columns=["run_id"]).to_string(index=False), markup=False, soft_wrap=True)
+    console.print(summary.round(2).to_string(index=False), markup=False, soft_wrap=True)
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(
+            f"# {env} runs{f' (budget {budget})' if budget else ''}\n\n"
+            f"Regenerate: `oprl runs --env {env}{f' --budget {budget}' if budget else ''} --out {out}`\n\n"
+            f"## Per setting (greedy evaluation, over seeds)\n\n{summary.round(2).to_markdown(index=False)}\n\n"
+            f"## Runs\n\n{frame.to_markdown(index=False)}\n"
+        )
+        console.print(f"wrote {out}", markup=False)
+
+
 def main() -> None:
     """Console entry point: usage errors become one line on stderr with exit code 2."""
     try:

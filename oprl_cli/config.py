@@ -247,10 +247,14 @@ class RunConfig:
         self.dqn.validate("dqn")
 
     @property
+    def setting(self) -> str:
+        """The swept setting: the scheme's, or the discount factor for main-only (Fig. 6a)."""
+        return self.scheme.setting if self.scheme.name != "main" else f"gamma{self.gamma:g}"
+
+    @property
     def run_name(self) -> str:
         """CleanRL-style name: `{env}__{scheme}__{setting}__s{seed}`."""
-        setting = self.scheme.setting if self.scheme.name != "main" else f"gamma{self.gamma:g}"
-        return f"{self.env}__{self.scheme.name}__{setting}__s{self.seed}"
+        return f"{self.env}__{self.scheme.name}__{self.setting}__s{self.seed}"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -46,7 +46,7 @@ def execute(
     tags = {
         "env": cfg.env,
         "scheme": cfg.scheme.name,
-        "setting": cfg.scheme.setting,
+        "setting": cfg.setting,
         "seed": str(cfg.seed),
         "budget": cfg.budget,
         "config_hash": cfg.config_hash,

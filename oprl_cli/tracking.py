@@ -118,6 +118,13 @@ class Tracker:
             self.client.log_batch(handle.run_id, params=items[i : i + _MAX_PARAMS_PER_BATCH])
         return handle
 
+    def search_runs(self, experiment: str) -> list[Any]:
+        """Every run of an experiment (none if it does not exist)."""
+        exp = self.client.get_experiment_by_name(experiment)
+        if exp is None:
+            return []
+        return list(self.client.search_runs([exp.experiment_id], max_results=50_000))
+
     def open_run(self, run_id: str) -> tuple[RunHandle, Any]:
         """Reopen an existing run (e.g. for `oprl eval`); unknown ids raise ConfigError."""
         try:

@@ -139,3 +139,20 @@ def test_eval_of_an_unknown_run_id_is_one_line(store):
     proc = oprl_cli("eval", "0123456789abcdef", "--tracking-uri", store)
     assert proc.returncode == 2 and proc.stderr.strip().startswith("error: unknown run id '0123456789abcdef'")
     assert "Traceback" not in proc.stderr
+
+
+def test_runs_lists_finished_runs_from_the_store(store, tmp_path):
+    for seed in ("0", "1"):
+        assert CliRunner().invoke(app, train_args(store, "--seed", seed)).exit_code == 0
+    out = tmp_path / "runs.md"
+    result = CliRunner().invoke(app, ["runs", "--tracking-uri", store, "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    text = out.read_text()
+    assert "delivery__main__gamma0.95__s0" in text and "delivery__main__gamma0.95__s1" in text
+    client, found = runs(store)
+    evals = sorted(r.data.metrics["eval/deliveries"] for r in found)
+    # the per-setting row aggregates the two seeds' greedy deliveries
+    row = re.search(r"\| main\s+\| gamma0\.95\s+\|\s+2 \|\s+([\d.]+) \|", text)
+    assert row and float(row.group(1)) == pytest.approx(sum(evals) / 2)
+    empty = CliRunner().invoke(app, ["runs", "--budget", "paper", "--tracking-uri", store])
+    assert empty.exit_code == 1
