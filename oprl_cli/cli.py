@@ -168,7 +168,9 @@ def eval_(
 def runs(
     env: Annotated[str, typer.Option(help="Environment: delivery.")] = "delivery",
     budget: Annotated[str | None, typer.Option(help="Only runs of this budget.")] = None,
-    out: Annotated[Path | None, typer.Option(help="Also write the listing and the per-setting summary as markdown.")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Also write the listing and the per-setting summary as markdown.")
+    ] = None,
     tracking_uri: TrackingUri = None,
 ) -> None:
     """List finished runs with their greedy evaluation, read from MLflow (never trains)."""

@@ -37,7 +37,7 @@ class OPRL(RewardScheme):
             cfg.hidden,
             initial_main_weight=cfg.initial_main_weight or None,
         )
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate, fused=True)
         self.buffer = TrajectoryBuffer(cfg.capacity)
         self.pending: list[Trajectory] = []  # episodes that ended after the buffer filled
         self.iteration = 0
