@@ -164,6 +164,89 @@ def eval_(
     console.print(table)
 
 
+COMPARISONS = ("baselines",)
+
+
+class SweepDisplay:
+    """One live view: overall progress, and per running child its env steps and main objective."""
+
+    def __init__(self, total: int):
+        self.progress = Progress(
+            TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(), TextColumn("children"), TimeElapsedColumn()
+        )
+        self.task = self.progress.add_task("sweep", total=total)
+        self.running: dict[str, dict[str, Any]] = {}
+
+    def on_event(self, event: dict[str, Any]) -> None:
+        name, kind = event["run"], event["kind"]
+        if kind == "start":
+            self.running[name] = {"env_steps": 0, "total_steps": event["total_steps"], "main": 0.0, "main_name": "main"}
+        elif kind == "progress" and name in self.running:
+            self.running[name].update({k: event[k] for k in ("env_steps", "total_steps", "main", "main_name")})
+        elif kind in ("end", "skipped"):
+            self.running.pop(name, None)
+            self.progress.advance(self.task)
+
+    def __rich__(self) -> Any:
+        from rich.console import Group
+
+        table = Table(show_header=True, header_style="bold", box=None)
+        for col in ("running child", "env steps", "main objective (last 20 episodes)"):
+            table.add_column(col)
+        for name, r in sorted(self.running.items()):
+            table.add_row(name, f"{r['env_steps']:,} / {r['total_steps']:,}", f"{r['main_name']} {r['main']:.2f}")
+        return Group(self.progress, table)
+
+
+@app.command()
+def compare(
+    what: Annotated[str, typer.Argument(help="What to compare: baselines (every grid of the env).")],
+    env: Annotated[str, typer.Option(help="Environment: delivery.")] = "delivery",
+    seeds: Annotated[
+        int | None, typer.Option(help="Use seeds 0..N-1 [default: the env's seeds in experiments.toml].")
+    ] = None,
+    budget: Annotated[str, typer.Option(help="Budget from experiments.toml: quick or paper.")] = "quick",
+    only: Annotated[list[str] | None, typer.Option(help="Run only this grid (repeatable).")] = None,
+    workers: Annotated[int | None, typer.Option(help="Parallel child runs [default: usable cores].")] = None,
+    tracking_uri: TrackingUri = None,
+    experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
+) -> None:
+    """Run the paper's baseline grid as one tracked sweep of child runs, in parallel."""
+    from rich.live import Live
+
+    from oprl_cli.config import expand
+    from oprl_cli.sweep import Child, LocalBackend, run_sweep
+
+    if what not in COMPARISONS:
+        raise fail(f"unknown comparison {what!r}; allowed: {', '.join(COMPARISONS)}")
+    if workers is not None and workers < 1:
+        raise fail(f"--workers {workers}: must be >= 1")
+    try:
+        children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments)]
+        tracker = _tracker(tracking_uri)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    backend = LocalBackend(workers)
+    display = SweepDisplay(len(children))
+    command = shlex.join(["oprl", *sys.argv[1:]])
+    console.print(f"{len(children)} child runs of {env} ({budget} budget) on {backend.workers} worker(s)", markup=False)
+    with Live(display, console=console, refresh_per_second=4, transient=False):
+        result = run_sweep(what, env, budget, children, tracker, backend, command, display.on_event)
+    counts = {s: sum(r.status == s for r in result.results) for s in ("FINISHED", "SKIPPED", "FAILED")}
+    console.print(
+        f"sweep run {result.parent_run_id}: {counts['FINISHED']} finished, {counts['SKIPPED']} skipped "
+        f"(already finished), {counts['FAILED']} failed in {result.wall_seconds:.0f} s",
+        markup=False,
+    )
+    for r in result.failed:
+        err.print(f"failed: {r.run_name}: {r.error}", markup=False, highlight=False, soft_wrap=True)
+    from oprl_cli.tracking import ui_command
+
+    console.print(f"browse the runs:  {ui_command(tracker.uri)}", markup=False, soft_wrap=True)
+    if result.failed:
+        raise typer.Exit(1)
+
+
 @app.command()
 def runs(
     env: Annotated[str, typer.Option(help="Environment: delivery.")] = "delivery",

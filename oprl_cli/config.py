@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import hashlib
+import itertools
 import json
 import os
 import tomllib
@@ -387,8 +388,51 @@ def default_experiments_path() -> Path:
     return here if here.exists() else Path(__file__).resolve().parent.parent / "experiments.toml"
 
 
-def load_experiments(path: Path) -> dict[str, Any]:
-    """Read `experiments.toml`; syntax errors name the file and line."""
+@dataclass(frozen=True)
+class Grid:
+    """A named experiment grid: one scheme, fixed settings, and lists of values to sweep."""
+
+    name: str
+    scheme: str
+    set: dict[str, Any]
+    sweep: dict[str, list[Any]]
+
+    def points(self) -> list[dict[str, Any]]:
+        """The cartesian product of the sweep lists, as override dicts (one per setting)."""
+        keys = list(self.sweep)
+        return [dict(zip(keys, values, strict=True)) for values in itertools.product(*self.sweep.values())]
+
+
+@dataclass(frozen=True)
+class EnvExperiments:
+    """One environment's table of `experiments.toml`."""
+
+    env: str
+    source: Path
+    seeds: tuple[int, ...]
+    defaults: dict[str, Any]
+    budgets: dict[str, dict[str, Any]]
+    grids: dict[str, Grid]
+
+
+_ENV_KEYS = ("seeds", "defaults", "budgets", "grids")
+_GRID_KEYS = ("scheme", "set", "sweep")
+
+
+def _flat_layer(table: Any, where: str) -> dict[str, Any]:
+    """A settings table as {dotted path: value}; accepts nested tables and quoted dotted keys."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: expected a table, got {table!r}")
+    flat = flatten(table)
+    allowed = _field_paths(RunConfig)
+    for path in flat:
+        if path not in allowed:
+            raise _unknown_key(path, allowed, f"{where} ")
+    return flat
+
+
+def load_experiments(path: Path) -> dict[str, EnvExperiments]:
+    """Read and check `experiments.toml`; every error names the file and the key's path."""
     try:
         text = path.read_text()
     except OSError as exc:
@@ -397,45 +441,120 @@ def load_experiments(path: Path) -> dict[str, Any]:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    out: dict[str, EnvExperiments] = {}
     for env, table in data.items():
         if env not in ENV_NAMES:
             raise ConfigError(f"{path}: unknown environment table {env!r}; allowed: {', '.join(ENV_NAMES)}")
         for key in table:
-            if key not in ("defaults", "budgets"):
-                raise _unknown_key(f"{env}.{key}", [f"{env}.defaults", f"{env}.budgets"], f"{path}: ")
-    return data
+            if key not in _ENV_KEYS:
+                raise _unknown_key(f"{env}.{key}", [f"{env}.{k}" for k in _ENV_KEYS], f"{path}: ")
+        seeds = table.get("seeds", [0])
+        if not isinstance(seeds, list) or not seeds or not all(type(x) is int and x >= 0 for x in seeds):
+            raise ConfigError(f"{path}: {env}.seeds: expected a non-empty list of integers >= 0, got {seeds!r}")
+        if len(set(seeds)) != len(seeds):
+            raise ConfigError(f"{path}: {env}.seeds: duplicate seeds in {seeds!r}")
+        budgets = table.get("budgets", {})
+        if not isinstance(budgets, dict):
+            raise ConfigError(f"{path}: {env}.budgets: expected a table of budgets")
+        grids: dict[str, Grid] = {}
+        for name, g in table.get("grids", {}).items():
+            where = f"{path}: [{env}.grids.{name}]"
+            if not isinstance(g, dict):
+                raise ConfigError(f"{where}: expected a table")
+            for key in g:
+                if key not in _GRID_KEYS:
+                    raise _unknown_key(key, list(_GRID_KEYS), f"{where} ")
+            scheme = g.get("scheme")
+            if scheme not in SCHEME_NAMES:
+                raise ConfigError(f"{where} scheme: unknown scheme {scheme!r}; allowed: {', '.join(SCHEME_NAMES)}")
+            sweep = _flat_layer(g.get("sweep", {}), f"{where} sweep:")
+            for key, values in sweep.items():
+                if not isinstance(values, list) or not values:
+                    raise ConfigError(f"{where} sweep.{key}: expected a non-empty list of values, got {values!r}")
+            grids[name] = Grid(name, scheme, _flat_layer(g.get("set", {}), f"{where} set:"), sweep)
+        out[env] = EnvExperiments(
+            env,
+            path,
+            tuple(seeds),
+            _flat_layer(table.get("defaults", {}), f"{path}: [{env}.defaults]"),
+            {b: _flat_layer(t, f"{path}: [{env}.budgets.{b}]") for b, t in budgets.items()},
+            grids,
+        )
+    return out
 
 
-def resolve(
-    env: str,
-    budget: str,
-    overrides: dict[str, Any],
-    experiments: Path | None = None,
-) -> RunConfig:
-    """Resolve and validate a run's configuration (see the module docstring for the order)."""
+def _env_experiments(env: str, experiments: Path | None) -> EnvExperiments:
     if env not in ENV_NAMES:
         raise ConfigError(f"unknown env {env!r}; allowed: {', '.join(ENV_NAMES)}")
     path = experiments or default_experiments_path()
-    table = load_experiments(path).get(env, {})
-    budgets = table.get("budgets", {})
-    if budget not in budgets:
-        allowed = ", ".join(budgets) or "none defined"
-        raise ConfigError(f"unknown budget {budget!r} for env {env!r}; allowed: {allowed} (from {path})")
-    layers = [
-        (table.get("defaults", {}), f"{path}: [{env}.defaults] "),
-        (budgets[budget], f"{path}: [{env}.budgets.{budget}] "),
-        (nest(overrides), ""),
+    found = load_experiments(path).get(env)
+    if found is None:
+        raise ConfigError(f"{path}: no [{env}] table")
+    return found
+
+
+def _resolve(exp: EnvExperiments, budget: str, layers: list[tuple[dict[str, Any], str]]) -> RunConfig:
+    if budget not in exp.budgets:
+        allowed = ", ".join(exp.budgets) or "none defined"
+        raise ConfigError(f"unknown budget {budget!r} for env {exp.env!r}; allowed: {allowed} (from {exp.source})")
+    base = [
+        (exp.defaults, f"{exp.source}: [{exp.env}.defaults] "),
+        (exp.budgets[budget], f"{exp.source}: [{exp.env}.budgets.{budget}] "),
     ]
-    data: dict[str, Any] = {"env": env, "budget": budget}
-    for layer, source in layers:
-        build(RunConfig, layer, source=source)  # type-check each layer against its own source
-        data = merge(data, layer)
+    data: dict[str, Any] = {"env": exp.env, "budget": budget}
+    for layer, source in base + layers:
+        nested = nest(layer)
+        build(RunConfig, nested, source=source)  # type-check each layer against its own source
+        data = merge(data, nested)
     cfg = build(RunConfig, data)
     cfg.validate()
     from oprl_cli.registry import check_config  # imports gymnasium and the envs
 
     check_config(cfg)
     return cfg
+
+
+def resolve(env: str, budget: str, overrides: dict[str, Any], experiments: Path | None = None) -> RunConfig:
+    """Resolve and validate one run's configuration (see the module docstring for the order)."""
+    return _resolve(_env_experiments(env, experiments), budget, [(overrides, "")])
+
+
+def expand(
+    env: str,
+    budget: str,
+    seeds: int | None = None,
+    only: list[str] | None = None,
+    experiments: Path | None = None,
+) -> list[tuple[str, RunConfig]]:
+    """Every (grid name, config) of the env's grids x settings x seeds, validated up front.
+
+    Args:
+        seeds: use seeds 0..seeds-1 instead of the file's seed list.
+        only: names of the grids to run (default: all).
+    """
+    exp = _env_experiments(env, experiments)
+    if not exp.grids:
+        raise ConfigError(f"{exp.source}: no grids for env {env!r} (add [{env}.grids.<name>] tables)")
+    unknown = [n for n in only or [] if n not in exp.grids]
+    if unknown:
+        raise ConfigError(f"--only {unknown[0]!r}: unknown grid for env {env!r}; allowed: {', '.join(exp.grids)}")
+    if seeds is not None and seeds < 1:
+        raise ConfigError(f"--seeds {seeds}: must be >= 1")
+    seed_list = tuple(range(seeds)) if seeds is not None else exp.seeds
+    children = []
+    for name, grid in exp.grids.items():
+        if only and name not in only:
+            continue
+        source = f"{exp.source}: [{env}.grids.{name}] "
+        for point in grid.points():
+            for seed in seed_list:
+                layer = {**grid.set, "scheme.name": grid.scheme, **point, "seed": seed}
+                try:
+                    children.append((name, _resolve(exp, budget, [(layer, source)])))
+                except ConfigError as exc:
+                    text = str(exc)
+                    raise ConfigError(text if text.startswith(str(exp.source)) else source + text) from None
+    return children
 
 
 def from_toml(text: str) -> RunConfig:

@@ -15,6 +15,8 @@ def runs_frame(tracker: Tracker, env: str, budget: str | None = None, status: st
     rows = []
     for run in tracker.search_runs(experiment_name(env)):
         tags, metrics = run.data.tags, run.data.metrics
+        if "config_hash" not in tags:  # a sweep's parent run
+            continue
         if budget and tags.get("budget") != budget or status and run.info.status != status:
             continue
         row = {

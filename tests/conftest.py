@@ -23,7 +23,13 @@ TINY_GAME = {
 
 def tiny(**overrides):
     """A resolved config on the tiny game with a small budget."""
-    base = {**TINY_GAME, "total_steps": 3000, "dqn.learning_starts": 300, "log_interval": 500}
+    base = {
+        **TINY_GAME,
+        "total_steps": 3000,
+        "dqn.learning_starts": 300,
+        "dqn.exploration_fraction": 0.3,
+        "log_interval": 500,
+    }
     return resolve("delivery", "quick", {**base, **overrides}, EXPERIMENTS)
 
 
