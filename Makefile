@@ -1,5 +1,7 @@
-# `make run`: the main job on the embedded default (OP-RL on charging & delivery, quick budget,
-# local MLflow store under ./mlruns/). `make test`: the test suite. Both set up .venv first.
+# `make run`: the main job on the embedded default: the paper's baseline sweep on charging & delivery
+# at the quick budget (local MLflow store under ./mlruns/), then its tables and figures in
+# results/quick/delivery/ (the committed results/delivery/ comes from the paper budget).
+# `make test`: lint and the test suite. Both set up .venv first.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -16,7 +18,8 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/oprl train --env delivery --scheme oprl --budget quick
+	$(BIN)/oprl compare baselines --env delivery --budget quick
+	$(BIN)/oprl table --env delivery --budget quick --out results/quick
 
 test: $(STAMP)
 	$(BIN)/ruff check oprl_cli envs tests

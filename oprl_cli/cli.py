@@ -258,7 +258,7 @@ def runs(
 ) -> None:
     """List finished runs with their greedy evaluation, read from MLflow (never trains)."""
     from oprl_cli.config import ENV_NAMES
-    from oprl_cli.report import runs_frame, summary_frame
+    from oprl_cli.tables import runs_frame, summary_frame
 
     if env not in ENV_NAMES:
         raise fail(f"unknown env {env!r}; allowed: {', '.join(ENV_NAMES)}")
@@ -284,6 +284,58 @@ def runs(
             f"## Runs\n\n{frame.to_markdown(index=False)}\n"
         )
         console.print(f"wrote {out}", markup=False)
+
+
+def _rich_table(title: str, frame) -> Table:
+    from rich.markup import escape
+
+    table = Table(title=escape(title), title_justify="left", show_lines=False)
+    for col in frame.columns:
+        table.add_column(str(col), overflow="fold")
+    for row in frame.itertuples(index=False):
+        table.add_row(*(str(v) for v in row))
+    return table
+
+
+@app.command()
+def table(
+    env: Annotated[str, typer.Option(help="Environment: delivery, or all.")] = "delivery",
+    format: Annotated[str, typer.Option("--format", help="Table files: markdown, csv or latex.")] = "markdown",
+    out: Annotated[Path, typer.Option(help="Results folder; tables go to <out>/<env>/.")] = Path("results"),
+    budget: Annotated[str | None, typer.Option(help="Budget of the runs [default: that of the newest sweep].")] = None,
+    tracking_uri: TrackingUri = None,
+    experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
+) -> None:
+    """Regenerate the paper's tables and figures from tracked runs (never trains)."""
+    from oprl_cli.tables import BUILDERS, FORMATS, write
+
+    envs = list(BUILDERS) if env == "all" else [env]
+    for name in envs:
+        if name not in BUILDERS:
+            raise fail(f"unknown env {name!r} for tables; allowed: {', '.join(BUILDERS)}, all")
+    if format not in FORMATS:
+        raise fail(f"--format {format!r}: allowed: {', '.join(FORMATS)}")
+    try:
+        tracker = _tracker(tracking_uri)
+        for name in envs:
+            chosen = budget or _newest_sweep_budget(tracker, name)
+            target = out / name
+            ts = BUILDERS[name](tracker, chosen, target, experiments)
+            for title, frame in ts.tables.values():
+                console.print(_rich_table(title, frame))
+            for note in ts.notes:
+                console.print(f"note: {note}", markup=False)
+            files = write(ts, target, format)
+            console.print(f"wrote {len(files)} files and {len(ts.figures)} figures to {target}/", markup=False)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+
+
+def _newest_sweep_budget(tracker, env: str) -> str:
+    from oprl_cli.runner import experiment_name
+
+    sweeps = [r for r in tracker.search_runs(experiment_name(env)) if r.data.tags.get("sweep")]
+    return max(sweeps, key=lambda r: r.info.start_time).data.tags.get("budget", "quick") if sweeps else "quick"
 
 
 def main() -> None:

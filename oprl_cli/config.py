@@ -230,6 +230,8 @@ class RunConfig:
     """Env steps between logged learner metrics (loss, epsilon, env steps per second)."""
     budget: str = "quick"
     """Name of the budget the run was resolved with (informational)."""
+    fail_at_step: int = 0
+    """Testing aid: raise a RuntimeError once this many env steps are done (0 = never)."""
 
     def validate(self) -> None:
         _require(self.env in ENV_NAMES, "env", f"unknown env {self.env!r}; allowed: {', '.join(ENV_NAMES)}")
@@ -243,6 +245,7 @@ class RunConfig:
             value = getattr(self, name)
             _require(value >= 1, name, f"must be >= 1, got {value}")
         _require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+        _require(self.fail_at_step >= 0, "fail_at_step", f"must be >= 0, got {self.fail_at_step}")
         self.delivery.validate("delivery")
         self.scheme.validate("scheme")
         self.dqn.validate("dqn")

@@ -105,6 +105,8 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
                 ep.add(obs[i], int(actions[i]), step.rewards[i])
             obs = step.obs
             before, env_steps = env_steps, env_steps + cfg.n_envs
+            if 0 < cfg.fail_at_step <= env_steps:
+                raise RuntimeError(f"fail_at_step={cfg.fail_at_step} reached (a deliberate test failure)")
 
             # 2. finished episodes go to the scheme (OP-RL's trajectory buffer) and to tracking
             for i in np.flatnonzero(step.terminated | step.truncated):

@@ -1,0 +1,524 @@
+"""Tables and figures regenerated from MLflow runs only (this module never trains).
+
+What a table expects comes from the env's grids in `experiments.toml` (expanded exactly as the sweep
+expands them); what it shows comes from the FINISHED runs whose `config_hash` matches. A missing run
+shows as "—" and is listed in the notes. The paper's values come from `oprl_cli.paper`, in columns
+labelled as the paper's.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from scipy import stats
+
+from oprl_cli import paper
+from oprl_cli.config import RunConfig, expand, from_toml
+from oprl_cli.registry import make_env
+from oprl_cli.runner import experiment_name
+from oprl_cli.tracking import Tracker
+
+MISSING = "—"
+RUN_COLUMNS = (
+    "run_id",
+    "run_name",
+    "status",
+    "scheme",
+    "setting",
+    "seed",
+    "budget",
+    "config_hash",
+    "start_time",
+    "env_steps",
+    "wall_s",
+    "sps",
+)
+FORMATS = ("markdown", "csv", "latex")
+
+
+# --- runs in the store ---------------------------------------------------------------------------
+
+
+def runs_frame(tracker: Tracker, env: str, budget: str | None = None, status: str | None = "FINISHED") -> pd.DataFrame:
+    """One row per child run of `env`: tags, wall time, env steps/s and every `eval/` metric."""
+    rows = []
+    for run in tracker.search_runs(experiment_name(env)):
+        tags, metrics = run.data.tags, run.data.metrics
+        if "config_hash" not in tags:  # a sweep's parent run
+            continue
+        if budget and tags.get("budget") != budget or status and run.info.status != status:
+            continue
+        row = {
+            "run_id": run.info.run_id,
+            "run_name": run.info.run_name,
+            "status": run.info.status,
+            "scheme": tags.get("scheme"),
+            "setting": tags.get("setting"),
+            "seed": int(tags.get("seed", -1)),
+            "budget": tags.get("budget"),
+            "config_hash": tags["config_hash"],
+            "start_time": run.info.start_time,
+            "env_steps": int(tags.get("env_steps", 0)),
+            "wall_s": round(metrics.get("perf/wall_seconds", float("nan")), 1),
+            "sps": round(metrics.get("perf/mean_sps", float("nan"))),
+        }
+        row.update({k.removeprefix("eval/"): v for k, v in sorted(metrics.items()) if k.startswith("eval/")})
+        rows.append(row)
+    if not rows:
+        return pd.DataFrame(columns=list(RUN_COLUMNS))
+    return pd.DataFrame(rows).sort_values(["scheme", "setting", "seed"]).reset_index(drop=True)
+
+
+def summary_frame(runs: pd.DataFrame, objectives: tuple[str, ...]) -> pd.DataFrame:
+    """Mean, min and max over seeds of each objective's greedy count, per scheme and setting."""
+    cols = [o for o in objectives if o in runs.columns]
+    out = runs.groupby(["scheme", "setting"])[cols].agg(["mean", "min", "max"])
+    out.columns = [f"{o} {stat}" for o, stat in out.columns]
+    out.insert(0, "seeds", runs.groupby(["scheme", "setting"]).size())
+    return out.reset_index()
+
+
+# --- statistics ----------------------------------------------------------------------------------
+
+
+def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
+    """Mean and half-width of the Student-t confidence interval (nan half-width for one value)."""
+    x = np.asarray(values, dtype=float)
+    if len(x) == 0:
+        return float("nan"), float("nan")
+    if len(x) == 1:
+        return float(x[0]), float("nan")
+    half = stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
+    return float(x.mean()), float(half)
+
+
+def fmt_ci(values: Sequence[float]) -> str:
+    if len(values) == 0:
+        return MISSING
+    mean, half = mean_ci(values)
+    return f"{mean:.2f}" if math.isnan(half) else f"{mean:.2f} ± {half:.2f}"
+
+
+# --- the expected children and the runs found for them --------------------------------------------
+
+
+@dataclass
+class Cell:
+    """One (grid, setting): its expected configs and the FINISHED runs found for them."""
+
+    grid: str
+    setting: str
+    configs: list[RunConfig]
+    runs: pd.DataFrame
+
+    @property
+    def missing(self) -> list[str]:
+        found = set(self.runs["config_hash"]) if len(self.runs) else set()
+        return [c.run_name for c in self.configs if c.config_hash not in found]
+
+    def values(self, metric: str) -> list[float]:
+        return [] if metric not in self.runs else [v for v in self.runs[metric].tolist() if not pd.isna(v)]
+
+
+@dataclass
+class Collected:
+    env: str
+    budget: str
+    cells: dict[tuple[str, str], Cell]
+    notes: list[str] = field(default_factory=list)
+
+    def cell(self, grid: str, setting: str) -> Cell | None:
+        return self.cells.get((grid, setting))
+
+    def grid(self, grid: str) -> list[Cell]:
+        return [c for (g, _), c in self.cells.items() if g == grid]
+
+
+def collect(tracker: Tracker, env: str, budget: str, experiments: Path | None = None) -> Collected:
+    """Match the env's expanded grids against the FINISHED runs (the newest run per config hash)."""
+    runs = runs_frame(tracker, env, budget)
+    if len(runs):
+        runs = runs.sort_values("start_time").drop_duplicates("config_hash", keep="last")
+    cells: dict[tuple[str, str], Cell] = {}
+    for grid, cfg in expand(env, budget, experiments=experiments):
+        key = (grid, cfg.setting)
+        cell = cells.setdefault(key, Cell(grid, cfg.setting, [], runs.iloc[0:0]))
+        cell.configs.append(cfg)
+    for cell in cells.values():
+        hashes = {c.config_hash for c in cell.configs}
+        cell.runs = runs[runs["config_hash"].isin(hashes)] if len(runs) else runs
+    out = Collected(env, budget, cells)
+    for cell in cells.values():
+        out.notes.extend(f"missing run: {name}" for name in cell.missing)
+    return out
+
+
+# --- charging & delivery: Tables I, II, the baselines, Figs. 6 and 7 --------------------------------
+
+
+def delivery_table1(col: Collected) -> pd.DataFrame:
+    """Table I: eq. (10) per delta, OP-RL, and the exact optimum, with the paper's values."""
+    rows = []
+    for cell in sorted(col.grid("dynamic"), key=lambda c: c.configs[0].scheme.delta):
+        delta = cell.configs[0].scheme.delta
+        p = paper.TABLE1_DYNAMIC.get(delta)
+        rows.append(_t1_row(f"eq. (10), δ = {delta:g}", cell, p))
+    for cell in col.grid("oprl"):
+        rows.append(_t1_row(f"OP-RL ({cell.setting})", cell, paper.TABLE1_OPRL))
+    cfg = next(iter(col.cells.values())).configs[0]
+    best, actions = make_env(cfg).unwrapped.solve_optimal()
+    charges = _count_charges(cfg, actions)
+    rows.append(
+        {
+            "setting": "exact optimum (DP)",
+            "seeds": MISSING,
+            "deliveries": str(best),
+            "charges": str(charges),
+            "deliveries (paper)": MISSING,
+            "charges (paper)": MISSING,
+        }
+    )
+    return pd.DataFrame(rows)
+
+
+def _t1_row(label: str, cell: Cell, paper_values: tuple[int, int] | None) -> dict[str, Any]:
+    return {
+        "setting": label,
+        "seeds": f"{len(cell.runs)}/{len(cell.configs)}",
+        "deliveries": fmt_ci(cell.values("deliveries")),
+        "charges": fmt_ci(cell.values("charges")),
+        "deliveries (paper)": MISSING if paper_values is None else str(paper_values[0]),
+        "charges (paper)": MISSING if paper_values is None else str(paper_values[1]),
+    }
+
+
+def _count_charges(cfg: RunConfig, actions: list[int]) -> int:
+    env = make_env(cfg).unwrapped
+    s, charges = env.initial_state(), 0
+    for a in actions:
+        s, (_, charged), *_ = env.transition(s, a)
+        charges += charged
+    return charges
+
+
+def delivery_table2(tracker: Tracker, col: Collected) -> tuple[pd.DataFrame, str | None]:
+    """Table II: OP-RL's learned weights at each delivery and charge of its greedy episode (the
+    lowest-seed OP-RL run), beside the paper's columns."""
+    cells = [c for c in col.grid("oprl") if len(c.runs)]
+    ours = pd.DataFrame(columns=["battery", "process", "w_c", "w_d"])
+    run_name = None
+    if cells:
+        run = cells[0].runs.sort_values("seed").iloc[0]
+        run_name = run["run_name"]
+        trace = pd.read_csv(_download(tracker, run["run_id"], "eval_trace.csv"))
+        trace = trace[trace["episode"] == 0]
+        events = trace[(trace["r_deliveries"] > 0) | (trace["r_charges"] > 0)]
+        ours = pd.DataFrame(
+            {
+                "battery": events["battery"].astype(int).tolist(),
+                "process": [
+                    f"{d + int(rd)}/{c + int(rc)}"
+                    for d, c, rd, rc in zip(
+                        events["deliveries"],
+                        events["charges"],
+                        events["r_deliveries"],
+                        events["r_charges"],
+                        strict=True,
+                    )
+                ],
+                "w_c": events["w_charges"].round(2).tolist(),
+                "w_d": events["w_deliveries"].round(2).tolist(),
+            }
+        )
+    n = max(len(ours), len(paper.TABLE2["battery"]))
+    table = pd.DataFrame({"event": range(1, n + 1)})
+    for key in ("battery", "process", "w_c", "w_d"):
+        table[f"{key} (ours)"] = _pad(ours[key].tolist(), n)
+    for key in ("battery", "process", "w_c", "w_d"):
+        table[f"{key} (paper)"] = _pad(paper.TABLE2[key], n)
+    return table, run_name
+
+
+def _pad(values: list[Any], n: int) -> list[Any]:
+    return [*values, *([MISSING] * (n - len(values)))]
+
+
+def delivery_baselines(col: Collected) -> pd.DataFrame:
+    """Main-only gamma sweep and fixed weights (and OP-RL): final greedy counts, mean ± 95% CI."""
+    rows = []
+    for grid in ("main", "fixed", "oprl"):
+        for cell in col.grid(grid):
+            rows.append(
+                {
+                    "scheme": grid,
+                    "setting": cell.setting,
+                    "seeds": f"{len(cell.runs)}/{len(cell.configs)}",
+                    "deliveries": fmt_ci(cell.values("deliveries")),
+                    "charges": fmt_ci(cell.values("charges")),
+                    "paper's claim": paper.BASELINE_CLAIMS.get((grid, cell.setting), MISSING),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def learning_curves(
+    tracker: Tracker, cells: list[Cell], metric: str, bins: int = 40
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per cell: bin centres, mean over seeds of the per-seed binned metric, and the 95% CI half-width."""
+    curves = {}
+    for cell in cells:
+        if not len(cell.runs):
+            continue
+        total = cell.configs[0].total_steps
+        edges = np.linspace(0, total, bins + 1)
+        per_seed = []
+        for run_id in cell.runs["run_id"]:
+            hist = tracker.client.get_metric_history(run_id, metric)
+            steps = np.array([m.step for m in hist])
+            values = np.array([m.value for m in hist])
+            idx = np.clip(np.digitize(steps, edges) - 1, 0, bins - 1)
+            sums, counts = np.bincount(idx, values, bins), np.bincount(idx, minlength=bins)
+            with np.errstate(invalid="ignore"):
+                per_seed.append(sums / counts)
+        arr = np.array(per_seed)
+        n = np.sum(~np.isnan(arr), axis=0)
+        with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)  # bins no seed reached, single seeds
+            mean = np.nanmean(arr, axis=0)
+            half = np.where(
+                n > 1, stats.t.ppf(0.975, np.maximum(n - 1, 1)) * np.nanstd(arr, axis=0, ddof=1) / np.sqrt(n), 0.0
+            )
+        curves[f"{cell.grid} {cell.setting}"] = ((edges[:-1] + edges[1:]) / 2, mean, np.nan_to_num(half))
+    return curves
+
+
+def plot_curves(
+    curves: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], title: str, ylabel: str, path: Path
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for label, (x, mean, half) in curves.items():
+        ax.plot(x, mean, label=label)
+        ax.fill_between(x, mean - half, mean + half, alpha=0.2)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if curves:
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no finished runs", ha="center", transform=ax.transAxes)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def policy_map(
+    tracker: Tracker, run_id: str, batteries: Sequence[int], package: int = 1, charges: int = 1
+) -> np.ndarray:
+    """Greedy action of a run's Q-network on every cell, per battery level: [len(batteries), size, size]."""
+    from oprl_cli.trainer import build
+
+    cfg = from_toml(tracker.download_text(run_id, "config.toml"))
+    _, _, learner = build(cfg)
+    learner.load_policy_state(tracker.download_torch(run_id, "policy.pt"))
+    d = cfg.delivery
+    pkg_cell = d.packages[package][0] * d.size + d.packages[package][1]
+    obs = np.array(
+        [[cell, b, pkg_cell, charges] for b in batteries for cell in range(d.size * d.size)], dtype=np.float32
+    )
+    with torch.no_grad():
+        actions = learner.q(torch.from_numpy(obs)).argmax(-1).numpy()
+    return actions.reshape(len(batteries), d.size, d.size)
+
+
+def plot_policy_maps(tracker: Tracker, col: Collected, path: Path, batteries: Sequence[int] = (18, 10, 4)) -> list[str]:
+    """Fig. 7 analogue: the greedy action on every cell at a few battery levels for a high-w_d and a
+    high-w_c fixed scheme, the dynamic rule (delta 9) and OP-RL (each the lowest-seed run)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    wanted = [
+        ("fixed", "w0.9-0.1", "high w_d (0.9, 0.1)"),
+        ("fixed", "w0.1-0.9", "high w_c (0.1, 0.9)"),
+        ("dynamic", "eq10-delta9", "eq. (10), δ = 9"),
+        ("oprl", None, "OP-RL"),
+    ]
+    rows = []
+    for grid, setting, label in wanted:
+        cells = [c for c in col.grid(grid) if (setting is None or c.setting == setting) and len(c.runs)]
+        if cells:
+            rows.append((label, cells[0].runs.sort_values("seed").iloc[0]))
+    arrows = {0: (0, 0.35), 1: (0, -0.35), 2: (-0.35, 0), 3: (0.35, 0)}
+    fig, axes = plt.subplots(
+        max(len(rows), 1), len(batteries), figsize=(3 * len(batteries), 3 * max(len(rows), 1)), squeeze=False
+    )
+    cfg = next(iter(col.cells.values())).configs[0].delivery
+    shown = []
+    for r, (label, run) in enumerate(rows):
+        maps = policy_map(tracker, run["run_id"], batteries)
+        shown.append(f"{label}: {run['run_name']} ({run['run_id']})")
+        for c, battery in enumerate(batteries):
+            ax = axes[r][c]
+            ax.set_xlim(-0.5, cfg.size - 0.5)
+            ax.set_ylim(cfg.size - 0.5, -0.5)
+            ax.set_xticks(range(cfg.size))
+            ax.set_yticks(range(cfg.size))
+            ax.grid(alpha=0.3)
+            ax.add_patch(plt.Rectangle((cfg.station[1] - 0.5, cfg.station[0] - 0.5), 1, 1, color="gold", alpha=0.5))
+            pr, pc = cfg.packages[1]
+            ax.add_patch(plt.Rectangle((pc - 0.5, pr - 0.5), 1, 1, color="tab:blue", alpha=0.3))
+            for row in range(cfg.size):
+                for colm in range(cfg.size):
+                    dx, dy = arrows[int(maps[c, row, colm])]
+                    ax.arrow(colm - dx / 2, row + dy / 2, dx, -dy, head_width=0.15, length_includes_head=True)
+            ax.set_title(f"{label}\nbattery {battery}", fontsize=9)
+    if not rows:
+        axes[0][0].text(0.5, 0.5, "no finished runs", ha="center", transform=axes[0][0].transAxes)
+    fig.suptitle("greedy action per cell (gold: station, blue: current package)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return shown
+
+
+def _download(tracker: Tracker, run_id: str, path: str) -> Path:
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp())
+    return Path(tracker.client.download_artifacts(run_id, path, str(tmp)))
+
+
+# --- writing ---------------------------------------------------------------------------------------
+
+
+def render(frame: pd.DataFrame, fmt: str) -> str:
+    if fmt == "markdown":
+        return frame.to_markdown(index=False)
+    if fmt == "csv":
+        return frame.to_csv(index=False)
+    return frame.to_latex(index=False)
+
+
+@dataclass
+class TableSet:
+    env: str
+    budget: str
+    tables: dict[str, tuple[str, pd.DataFrame]]
+    """file stem -> (title, table)"""
+    figures: dict[str, str]
+    """file name -> caption"""
+    notes: list[str]
+    provenance: dict[str, str]
+
+
+def latest_sweep(tracker: Tracker, env: str, budget: str) -> Any | None:
+    sweeps = [
+        r
+        for r in tracker.search_runs(experiment_name(env))
+        if r.data.tags.get("sweep") and r.data.tags.get("budget") == budget
+    ]
+    return max(sweeps, key=lambda r: r.info.start_time) if sweeps else None
+
+
+def delivery_tables(tracker: Tracker, budget: str, out: Path, experiments: Path | None = None) -> TableSet:
+    col = collect(tracker, "delivery", budget, experiments)
+    t2, t2_run = delivery_table2(tracker, col)
+    tables = {
+        "table1": (
+            "Table I: eq. (10) per delta, OP-RL and the exact optimum (greedy evaluation, mean ± 95% CI over seeds)",
+            delivery_table1(col),
+        ),
+        "table2": (
+            f"Table II: learned weights along OP-RL's greedy episode ({t2_run or 'no OP-RL run'}) at each delivery and charge",
+            t2,
+        ),
+        "baselines": (
+            "Baselines: main-only gamma sweep, fixed weights [w_d, w_c], OP-RL (greedy evaluation, mean ± 95% CI)",
+            delivery_baselines(col),
+        ),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    main = [c for c in col.grid("main")] + col.grid("oprl")
+    fixed = [c for c in col.grid("fixed")] + col.grid("oprl")
+    plot_curves(
+        learning_curves(tracker, main, "rollout/deliveries"),
+        "Fig. 6a: OP-RL vs main reward only",
+        "deliveries per episode (training)",
+        out / "fig6a.png",
+    )
+    plot_curves(
+        learning_curves(tracker, fixed, "rollout/deliveries"),
+        "Fig. 6b: OP-RL vs fixed weights",
+        "deliveries per episode (training)",
+        out / "fig6b.png",
+    )
+    maps = plot_policy_maps(tracker, col, out / "fig7.png")
+    figures = {
+        "fig6a.png": "Fig. 6a: training deliveries per episode, OP-RL vs main-only gammas (mean and 95% CI band over seeds)",
+        "fig6b.png": "Fig. 6b: training deliveries per episode, OP-RL vs fixed weights",
+        "fig7.png": "Fig. 7 analogue: greedy action per cell at battery 18, 10, 4 (package 2 showing, 1 charge so far); "
+        + "; ".join(maps),
+    }
+    sweep = latest_sweep(tracker, "delivery", budget)
+    commits = sorted(
+        {
+            r.data.tags.get("git_commit", "?")
+            for r in tracker.search_runs(experiment_name("delivery"))
+            if r.data.tags.get("budget") == budget
+        }
+    )
+    seeds = sorted({int(s) for c in col.cells.values() for s in c.runs["seed"]} if col.cells else set())
+    provenance = {
+        "tracking store": tracker.uri,
+        "budget": budget,
+        "latest sweep run": sweep.info.run_id if sweep else MISSING,
+        "git commits of the runs": ", ".join(commits) or MISSING,
+        "seeds found": ", ".join(map(str, seeds)) or MISSING,
+        "generated": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+    }
+    return TableSet("delivery", budget, tables, figures, col.notes, provenance)
+
+
+BUILDERS = {"delivery": delivery_tables}
+
+
+def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
+    """Write the tables in `fmt` and a README.md index with provenance; returns the files."""
+    ext = {"markdown": "md", "csv": "csv", "latex": "tex"}[fmt]
+    files = []
+    for stem, (_, frame) in ts.tables.items():
+        path = out / f"{stem}.{ext}"
+        path.write_text(render(frame, fmt) + "\n")
+        files.append(path)
+    lines = [
+        f"# {ts.env}: tables and figures ({ts.budget} budget)",
+        "",
+        f"Regenerate: `oprl table --env {ts.env} --budget {ts.budget} --format {fmt} --out {out.parent}`",
+        "",
+        "## Provenance",
+        "",
+    ]
+    lines += [f"- {k}: {v}" for k, v in ts.provenance.items()]
+    for stem, (title, frame) in ts.tables.items():
+        lines += ["", f"## {title}", "", f"File: `{stem}.{ext}`", "", frame.to_markdown(index=False)]
+    lines += ["", "## Figures", ""] + [f"- `{name}`: {caption}" for name, caption in ts.figures.items()]
+    lines += ["", "## Notes", ""] + ([f"- {n}" for n in ts.notes] or ["- every expected run was found"])
+    readme = out / "README.md"
+    readme.write_text("\n".join(lines) + "\n")
+    return [*files, readme]

@@ -1,0 +1,132 @@
+"""Grid expansion and validation, and real sweeps on the local process pool with a real store."""
+
+import tomllib
+
+import pytest
+import tomli_w
+from conftest import EXPERIMENTS
+from mlflow.tracking import MlflowClient
+
+from oprl_cli.config import ConfigError, expand
+from oprl_cli.sweep import Child, LocalBackend, run_sweep
+from oprl_cli.tracking import Tracker
+
+TINY_DEFAULTS = {
+    "delivery.size": 3,
+    "delivery.station": [0, 2],
+    "delivery.packages": [[2, 2], [0, 0], [2, 0]],
+    "delivery.capacity": 30,
+    "delivery.charge_amount": 30,
+    "delivery.max_ticks": 30,
+    "dqn.learning_starts": 100,
+    "log_interval": 200,
+    "scheme.oprl.capacity": 12,
+    "scheme.oprl.retain": 6,
+    "scheme.oprl.weight_updates": 10,
+}
+
+
+def tiny_experiments(path, seeds=(0,), steps=500, extra_grids=None):
+    """The real experiments.toml grids on the tiny game with a `tiny` budget."""
+    data = tomllib.loads(EXPERIMENTS.read_text())
+    data["delivery"]["seeds"] = list(seeds)
+    data["delivery"]["defaults"] = TINY_DEFAULTS
+    data["delivery"]["budgets"]["tiny"] = {"total_steps": steps}
+    data["delivery"]["grids"].update(extra_grids or {})
+    path.write_text(tomli_w.dumps(data))
+    return path
+
+
+def test_the_papers_grid_expands_to_15_settings_times_3_seeds():
+    children = expand("delivery", "quick", experiments=EXPERIMENTS)
+    assert len(children) == 45
+    settings = {(g, c.setting) for g, c in children}
+    assert {s for g, s in settings if g == "main"} == {"gamma0.9", "gamma0.95", "gamma0.99"}
+    assert {s for g, s in settings if g == "fixed"} == {"w0.9-0.1", "w0.7-0.3", "w0.5-0.5", "w0.3-0.7", "w0.1-0.9"}
+    assert sorted(c.scheme.delta for g, c in children if g == "dynamic" and c.seed == 0) == [5, 7, 9, 11, 13, 15]
+    assert {c.seed for _, c in children} == {0, 1, 2}
+    oprl = [c for g, c in children if g == "oprl"]
+    assert len(oprl) == 3 and all(c.gamma == 0.95 and c.scheme.oprl.capacity == 300 for c in oprl)
+    assert len(expand("delivery", "quick", seeds=1, only=["dynamic"], experiments=EXPERIMENTS)) == 6
+
+
+@pytest.mark.parametrize(
+    ("grid", "message"),
+    [
+        (
+            {"scheme": "fixed", "sweep": {"scheme.weights": [[0.5, 0.3, 0.2]]}},
+            "[delivery.grids.bad] scheme.weights: got 3 weights",
+        ),
+        (
+            {"scheme": "dynamic", "sweep": {"scheme.delta": [5, -1]}},
+            "[delivery.grids.bad] scheme.delta: must be >= 0, got -1.0",
+        ),
+        (
+            {"scheme": "oprl", "set": {"scheme.oprl.retain": 400}},
+            "[delivery.grids.bad] scheme.oprl.retain: K must be < M",
+        ),
+        ({"scheme": "main", "sweep": {"gamma": [0.9, 1.5]}}, "[delivery.grids.bad] gamma: must be in (0, 1], got 1.5"),
+        ({"scheme": "main", "sweep": {"gamma": "0.9"}}, "[delivery.grids.bad] sweep.gamma: expected a non-empty list"),
+        ({"scheme": "main", "sweep": {"gama": [0.9]}}, "unknown key 'gama'; did you mean 'gamma'?"),
+        ({"scheme": "main", "swep": {"gamma": [0.9]}}, "unknown key 'swep'; did you mean 'sweep'?"),
+        ({"scheme": "magic"}, "scheme: unknown scheme 'magic'"),
+        ({"scheme": "main", "sweep": {"dqn.batch_size": ["big"]}}, "dqn.batch_size: expected int, got 'big'"),
+    ],
+)
+def test_bad_grids_name_the_file_the_key_and_what_is_allowed(tmp_path, grid, message):
+    path = tiny_experiments(tmp_path / "experiments.toml", extra_grids={"bad": grid})
+    with pytest.raises(ConfigError) as exc:
+        expand("delivery", "tiny", experiments=path)
+    assert str(path) in str(exc.value) and message in str(exc.value)
+
+
+def test_duplicate_seeds_and_unknown_grid_are_refused(tmp_path):
+    path = tiny_experiments(tmp_path / "experiments.toml", seeds=(0, 0))
+    with pytest.raises(ConfigError, match="duplicate seeds"):
+        expand("delivery", "tiny", experiments=path)
+    with pytest.raises(
+        ConfigError, match="--only 'nope': unknown grid for env 'delivery'; allowed: main, fixed, dynamic, oprl"
+    ):
+        expand("delivery", "quick", only=["nope"], experiments=EXPERIMENTS)
+
+
+def children_of(tmp_path, grids, seeds=(0, 1), extra_grids=None):
+    path = tiny_experiments(tmp_path / "experiments.toml", seeds=seeds, extra_grids=extra_grids)
+    return [Child(g, c) for g, c in expand("delivery", "tiny", only=grids, experiments=path)]
+
+
+def test_sweep_is_idempotent_and_children_have_the_parent(tmp_path, store):
+    children = children_of(tmp_path, ["main"])
+    tracker = Tracker(store)
+    events = []
+    first = run_sweep("baselines", "delivery", "tiny", children, tracker, LocalBackend(2), "test", events.append)
+    assert [r.status for r in first.results] == ["FINISHED"] * 6
+    assert {e["kind"] for e in events} >= {"start", "progress", "end"}
+    client = MlflowClient(store)
+    runs = client.search_runs([client.get_experiment_by_name("oprl-delivery").experiment_id])
+    kids = [r for r in runs if "config_hash" in r.data.tags]
+    assert len(kids) == 6 and all(r.data.tags["mlflow.parentRunId"] == first.parent_run_id for r in kids)
+    assert client.get_run(first.parent_run_id).info.status == "FINISHED"
+    second = run_sweep("baselines", "delivery", "tiny", children, tracker, LocalBackend(2), "test")
+    assert [r.status for r in second.results] == ["SKIPPED"] * 6  # no child started
+    runs = client.search_runs([client.get_experiment_by_name("oprl-delivery").experiment_id])
+    assert len([r for r in runs if "config_hash" in r.data.tags]) == 6
+
+
+def test_a_child_that_raises_is_failed_and_the_others_finish(tmp_path, store):
+    broken = {"broken": {"scheme": "main", "set": {"fail_at_step": 50}}}
+    children = children_of(tmp_path, ["broken", "oprl"], seeds=(0,), extra_grids=broken)
+    result = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(2), "test")
+    status = {r.grid: r.status for r in result.results}
+    assert status == {"broken": "FAILED", "oprl": "FINISHED"}
+    assert "fail_at_step=50 reached" in result.failed[0].error
+    client = MlflowClient(store)
+    runs = {
+        r.info.run_name: r for r in client.search_runs([client.get_experiment_by_name("oprl-delivery").experiment_id])
+    }
+    failed = runs["delivery__main__gamma0.95__s0"]
+    assert failed.info.status == "FAILED" and "fail_at_step=50" in failed.data.tags["error"]
+    assert client.get_run(result.parent_run_id).info.status == "FAILED"
+    # a rerun retries the failed child only
+    again = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(1), "test")
+    assert {r.grid: r.status for r in again.results} == {"broken": "FAILED", "oprl": "SKIPPED"}

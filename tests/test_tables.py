@@ -1,0 +1,98 @@
+"""Tables and figures from a real store filled by a tiny real sweep; CI arithmetic on known samples."""
+
+import math
+
+import pandas as pd
+import pytest
+from test_sweep import tiny_experiments
+from typer.testing import CliRunner
+
+from oprl_cli import paper
+from oprl_cli.cli import app
+from oprl_cli.tables import MISSING, delivery_tables, mean_ci, write
+from oprl_cli.tracking import Tracker
+
+
+def test_mean_ci_on_known_samples():
+    mean, half = mean_ci([1.0, 2.0, 3.0])
+    assert mean == 2.0 and half == pytest.approx(4.302653 * 1.0 / math.sqrt(3), rel=1e-6)  # t(0.975, 2) s / sqrt(n)
+    mean, half = mean_ci([5.0, 5.0, 5.0, 5.0])
+    assert (mean, half) == (5.0, 0.0)
+    mean, half = mean_ci([7.0])
+    assert mean == 7.0 and math.isnan(half)
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    """The paper's grids on the tiny game, one seed, swept through the CLI into a fresh store."""
+    tmp = tmp_path_factory.mktemp("swept")
+    path = tiny_experiments(tmp / "experiments.toml", seeds=(0,), steps=400)
+    store = f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}"
+    args = [
+        "compare",
+        "baselines",
+        "--budget",
+        "tiny",
+        "--workers",
+        "2",
+        "--tracking-uri",
+        store,
+        "--experiments",
+        str(path),
+    ]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    return tmp, path, store
+
+
+def test_tables_structure_paper_columns_and_provenance(swept):
+    tmp, path, store = swept
+    ts = delivery_tables(Tracker(store), "tiny", tmp / "results" / "delivery", path)
+    t1 = ts.tables["table1"][1]
+    assert list(t1.columns) == ["setting", "seeds", "deliveries", "charges", "deliveries (paper)", "charges (paper)"]
+    assert t1["setting"].tolist()[:6] == [f"eq. (10), δ = {d}" for d in (5, 7, 9, 11, 13, 15)]
+    assert t1["deliveries (paper)"].tolist()[:6] == [str(paper.TABLE1_DYNAMIC[d][0]) for d in (5, 7, 9, 11, 13, 15)]
+    assert t1.iloc[6]["setting"].startswith("OP-RL") and t1.iloc[6]["deliveries (paper)"] == "11"
+    assert t1.iloc[-1]["setting"] == "exact optimum (DP)" and t1.iloc[-1]["deliveries"] == "3"
+    assert all(s == "1/1" for s in t1["seeds"][:-1])
+    t2 = ts.tables["table2"][1]
+    assert {"battery (ours)", "w_c (ours)", "w_d (ours)", "battery (paper)", "process (paper)", "w_c (paper)"} <= set(
+        t2.columns
+    )
+    assert t2["w_c (paper)"].tolist()[:16] == paper.TABLE2["w_c"]
+    base = ts.tables["baselines"][1]
+    assert set(base["scheme"]) == {"main", "fixed", "oprl"} and "paper's claim" in base.columns
+    assert ts.notes == []
+    assert ts.provenance["budget"] == "tiny" and ts.provenance["latest sweep run"] != MISSING
+    files = write(ts, tmp / "results" / "delivery", "csv")
+    assert pd.read_csv(tmp / "results" / "delivery" / "table1.csv")["setting"].iloc[0] == "eq. (10), δ = 5"
+    readme = (tmp / "results" / "delivery" / "README.md").read_text()
+    assert "## Provenance" in readme and "latest sweep run" in readme and "git commits of the runs" in readme
+    assert {f.name for f in files} == {"table1.csv", "table2.csv", "baselines.csv", "README.md"}
+    for fig in ("fig6a.png", "fig6b.png", "fig7.png"):
+        assert (tmp / "results" / "delivery" / fig).stat().st_size > 10_000
+
+
+def test_a_missing_run_is_a_dash_with_a_note(swept, tmp_path):
+    _, path, store = swept
+    two_seeds = tiny_experiments(tmp_path / "experiments.toml", seeds=(0, 1), steps=400)
+    ts = delivery_tables(Tracker(store), "tiny", tmp_path / "out", two_seeds)
+    t1 = ts.tables["table1"][1]
+    assert t1["seeds"].iloc[0] == "1/2"
+    assert "missing run: delivery__dynamic__eq10-delta5__s1" in ts.notes
+    empty = delivery_tables(Tracker(store), "paper", tmp_path / "out2", path)
+    assert empty.tables["table1"][1]["deliveries"].iloc[0] == MISSING
+
+
+def test_table_cli_writes_results_in_each_format(swept, tmp_path):
+    _, path, store = swept
+    for fmt, ext in (("markdown", "md"), ("latex", "tex")):
+        result = CliRunner().invoke(
+            app, ["table", "--format", fmt, "--out", str(tmp_path), "--tracking-uri", store, "--experiments", str(path)]
+        )
+        assert result.exit_code == 0, result.output
+        assert (tmp_path / "delivery" / f"table1.{ext}").exists()
+    assert "Table I" in result.output and "Table II" in result.output and "wrote 4 files and 3 figures" in result.output
+    assert "exact optimum (DP)" in (tmp_path / "delivery" / "table1.tex").read_text()
+    bad = CliRunner().invoke(app, ["table", "--format", "docx", "--tracking-uri", store])
+    assert bad.exit_code == 2
