@@ -27,6 +27,8 @@ class ConfigError(ValueError):
     """Bad user input; the CLI prints the message on one line and exits with code 2."""
 
 
+HASH_VERSION = 1
+"""Part of every config hash (see RunConfig.config_hash)."""
 ENV_NAMES = ("delivery",)
 SCHEME_NAMES = ("main", "fixed", "dynamic", "oprl")
 LEARNER_NAMES = ("dqn",)
@@ -272,10 +274,13 @@ class RunConfig:
 
     @property
     def config_hash(self) -> str:
-        """Stable hash of the resolved settings (the budget label excluded)."""
-        data = self.to_dict()
-        data.pop("budget")
-        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+        """Identity of the resolved settings: a hash of the settings that differ from the dataclass
+        defaults (the budget label excluded), so adding a new setting with a default does not
+        change the hashes of existing runs. Bump HASH_VERSION when a default changes meaning."""
+        defaults = RunConfig().flat()
+        diff = {k: v for k, v in self.flat().items() if k != "budget" and v != defaults.get(k)}
+        diff["__version__"] = HASH_VERSION
+        return hashlib.sha256(json.dumps(diff, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:

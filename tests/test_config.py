@@ -96,3 +96,10 @@ def test_defaults_are_the_papers():
     cfg = RunConfig()
     assert cfg.gamma == 0.95 and cfg.dqn.hidden == (100, 50)
     assert (cfg.scheme.oprl.capacity, cfg.scheme.oprl.retain) == (300, 150)
+
+
+def test_config_hash_ignores_settings_left_at_their_default():
+    base = RunConfig()
+    assert RunConfig(fail_at_step=0).config_hash == base.config_hash  # a field at its default adds nothing
+    assert RunConfig(fail_at_step=5).config_hash != base.config_hash
+    assert RunConfig(budget="paper").config_hash == base.config_hash  # the budget label is not identity
