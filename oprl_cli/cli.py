@@ -190,6 +190,8 @@ class SweepDisplay:
     def __rich__(self) -> Any:
         from rich.console import Group
 
+        if not self.running:
+            return self.progress
         table = Table(show_header=True, header_style="bold", box=None)
         for col in ("running child", "env steps", "main objective (last 20 episodes)"):
             table.add_column(col)

@@ -134,6 +134,26 @@ def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, args, need
     assert not (tmp_path / "mlruns").exists()  # no store, so no run
 
 
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["compare", "everything"], "unknown comparison 'everything'; allowed: baselines"),
+        (["compare", "baselines", "--workers", "0"], "--workers 0: must be >= 1"),
+        (["compare", "baselines", "--only", "nope"], "--only 'nope': unknown grid for env 'delivery'"),
+        (["compare", "baselines", "--seeds", "0"], "--seeds 0: must be >= 1"),
+        (["compare", "baselines", "--budget", "huge"], "unknown budget 'huge'"),
+        (["table", "--env", "mars"], "unknown env 'mars' for tables"),
+        (["table", "--format", "docx"], "--format 'docx': allowed: markdown, csv, latex"),
+    ],
+)
+def test_sweep_and_table_bad_input_is_one_line(tmp_path, args, needle):
+    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    proc = oprl_cli(*args, "--tracking-uri", store)
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr
+
+
 def test_eval_of_an_unknown_run_id_is_one_line(store):
     CliRunner().invoke(app, train_args(store, "--set", "total_steps=300"))  # make the store exist
     proc = oprl_cli("eval", "0123456789abcdef", "--tracking-uri", store)
