@@ -309,7 +309,7 @@ def table(
     experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
 ) -> None:
     """Regenerate the paper's tables and figures from tracked runs (never trains)."""
-    from oprl_cli.tables import BUILDERS, FORMATS, write
+    from oprl_cli.tables import BUILDERS, FORMATS, latest_sweep, write
 
     envs = list(BUILDERS) if env == "all" else [env]
     for name in envs:
@@ -320,7 +320,8 @@ def table(
     try:
         tracker = _tracker(tracking_uri)
         for name in envs:
-            chosen = budget or _newest_sweep_budget(tracker, name)
+            newest = latest_sweep(tracker, name)
+            chosen = budget or (newest.data.tags.get("budget", "quick") if newest else "quick")
             target = out / name
             ts = BUILDERS[name](tracker, chosen, target, experiments)
             for title, frame in ts.tables.values():
@@ -331,13 +332,6 @@ def table(
             console.print(f"wrote {len(files)} files and {len(ts.figures)} figures to {target}/", markup=False)
     except ConfigError as exc:
         raise fail(str(exc)) from None
-
-
-def _newest_sweep_budget(tracker, env: str) -> str:
-    from oprl_cli.runner import experiment_name
-
-    sweeps = [r for r in tracker.search_runs(experiment_name(env)) if r.data.tags.get("sweep")]
-    return max(sweeps, key=lambda r: r.info.start_time).data.tags.get("budget", "quick") if sweeps else "quick"
 
 
 def main() -> None:

@@ -9,6 +9,7 @@ labelled as the paper's.
 from __future__ import annotations
 
 import datetime as dt
+import io
 import math
 import warnings
 from collections.abc import Sequence
@@ -219,7 +220,7 @@ def delivery_table2(tracker: Tracker, col: Collected) -> tuple[pd.DataFrame, str
     if cells:
         run = cells[0].runs.sort_values("seed").iloc[0]
         run_name = run["run_name"]
-        trace = pd.read_csv(_download(tracker, run["run_id"], "eval_trace.csv"))
+        trace = pd.read_csv(io.StringIO(tracker.download_text(run["run_id"], "eval_trace.csv")))
         trace = trace[trace["episode"] == 0]
         events = trace[(trace["r_deliveries"] > 0) | (trace["r_charges"] > 0)]
         ours = pd.DataFrame(
@@ -282,9 +283,9 @@ def learning_curves(
         edges = np.linspace(0, total, bins + 1)
         per_seed = []
         for run_id in cell.runs["run_id"]:
-            hist = tracker.client.get_metric_history(run_id, metric)
-            steps = np.array([m.step for m in hist])
-            values = np.array([m.value for m in hist])
+            hist = tracker.metric_history(run_id, metric)
+            steps = np.array([step for step, _ in hist])
+            values = np.array([value for _, value in hist])
             idx = np.clip(np.digitize(steps, edges) - 1, 0, bins - 1)
             sums, counts = np.bincount(idx, values, bins), np.bincount(idx, minlength=bins)
             with np.errstate(invalid="ignore"):
@@ -397,13 +398,6 @@ def plot_policy_maps(tracker: Tracker, col: Collected, path: Path, batteries: Se
     return shown
 
 
-def _download(tracker: Tracker, run_id: str, path: str) -> Path:
-    import tempfile
-
-    tmp = Path(tempfile.mkdtemp())
-    return Path(tracker.client.download_artifacts(run_id, path, str(tmp)))
-
-
 # --- writing ---------------------------------------------------------------------------------------
 
 
@@ -427,11 +421,12 @@ class TableSet:
     provenance: dict[str, str]
 
 
-def latest_sweep(tracker: Tracker, env: str, budget: str) -> Any | None:
+def latest_sweep(tracker: Tracker, env: str, budget: str | None = None) -> Any | None:
+    """The newest sweep parent run of `env` (of `budget` if given), or None."""
     sweeps = [
         r
         for r in tracker.search_runs(experiment_name(env))
-        if r.data.tags.get("sweep") and r.data.tags.get("budget") == budget
+        if r.data.tags.get("sweep") and (budget is None or r.data.tags.get("budget") == budget)
     ]
     return max(sweeps, key=lambda r: r.info.start_time) if sweeps else None
 

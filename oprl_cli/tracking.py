@@ -137,6 +137,10 @@ class Tracker:
         with tempfile.TemporaryDirectory() as tmp:
             return Path(self.client.download_artifacts(run_id, path, tmp)).read_text()
 
+    def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]:
+        """(step, value) of every point of a metric."""
+        return [(m.step, m.value) for m in self.client.get_metric_history(run_id, key)]
+
     def download_torch(self, run_id: str, path: str) -> Any:
         with tempfile.TemporaryDirectory() as tmp:
             return torch.load(self.client.download_artifacts(run_id, path, tmp), weights_only=True)
