@@ -275,6 +275,7 @@ def runs(
     from oprl_cli.registry import env_info, make_env
 
     summary = summary_frame(frame, env_info(make_env(RunConfig(env=env))).objective_names)
+    frame = frame.drop(columns=["config_hash", "start_time"])
     console.print(frame.drop(columns=["run_id"]).to_string(index=False), markup=False, soft_wrap=True)
     console.print(summary.round(2).to_string(index=False), markup=False, soft_wrap=True)
     if out:
