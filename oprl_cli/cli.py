@@ -282,7 +282,7 @@ def runs(
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(
             f"# {env} runs{f' (budget {budget})' if budget else ''}\n\n"
-            f"Regenerate: `oprl runs --env {env}{f' --budget {budget}' if budget else ''} --out {out}`\n\n"
+            f"Regenerate: `oprl runs --env {env}{f' --budget {budget}' if budget else ''} --tracking-uri {tracker.uri} --out {out}`\n\n"
             f"## Per setting (greedy evaluation, over seeds)\n\n{summary.round(2).to_markdown(index=False)}\n\n"
             f"## Runs\n\n{frame.to_markdown(index=False)}\n"
         )

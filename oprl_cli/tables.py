@@ -504,7 +504,7 @@ def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
     lines = [
         f"# {ts.env}: tables and figures ({ts.budget} budget)",
         "",
-        f"Regenerate: `oprl table --env {ts.env} --budget {ts.budget} --format {fmt} --out {out.parent}`",
+        f"Regenerate: `oprl table --env {ts.env} --budget {ts.budget} --format {fmt} --out {out.parent} --tracking-uri {ts.provenance['tracking store']}`",
         "",
         "## Provenance",
         "",
