@@ -333,6 +333,9 @@ def table(
             console.print(f"wrote {len(files)} files and {len(ts.figures)} figures to {target}/", markup=False)
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    from oprl_cli.tracking import ui_command
+
+    console.print(f"browse the runs:  {ui_command(tracker.uri)}", markup=False, soft_wrap=True)
 
 
 def main() -> None:
