@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 from oprl_cli.config import RunConfig, from_toml
@@ -41,7 +41,6 @@ class ChildResult:
     run_id: str | None = None
     error: str | None = None
     wall_seconds: float = 0.0
-    evaluation: dict[str, float] = field(default_factory=dict)
 
 
 def usable_cores() -> int:
@@ -79,7 +78,6 @@ def run_child(payload: dict[str, Any], events: Any) -> ChildResult:
         "FINISHED",
         outcome.run_id,
         wall_seconds=outcome.wall_seconds,
-        evaluation=outcome.evaluation.metrics,
     )
 
 
