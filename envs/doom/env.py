@@ -114,10 +114,14 @@ class DoomDefendLineAcidEnv(gym.Env):
         self.observation_space = spaces.Dict(
             {
                 "screen": spaces.Box(0, 255, (1, screen_size, screen_size), np.uint8),
-                "features": spaces.Box(-np.inf, np.inf, (len(self.feature_names),), np.float32),
+                # health, ammo, then per-step counts (a handful at most: 100 is a loose bound)
+                "features": spaces.Box(
+                    np.zeros(len(self.feature_names), np.float32),
+                    np.array([self.scenario.max_health, self.scenario.max_ammo, 100, 100, 100], np.float32),
+                ),
             }
         )
-        self.reward_space = spaces.Box(0.0, np.inf, (len(self.objective_names),), np.float32)
+        self.reward_space = spaces.Box(0.0, 100.0, (len(self.objective_names),), np.float32)
         self.reward_dim = len(self.objective_names)
         self._buttons = [list(b) for _, b in ACTIONS]
 

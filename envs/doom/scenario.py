@@ -70,9 +70,12 @@ class Scenario:
     """Open floor between the two corridors."""
     monster_corridor_width: int = 64
     """Width of the monsters' corridor."""
-    skill: int = 1
-    """Doom skill level 1-5; 1 halves the damage the agent takes (our choice: at 2-3 the scripted agent died
-    within ~160-720 steps in every episode; the paper does not say). Ammo ignores skill's double-ammo rule."""
+    monster_damage_percent: int = 50
+    """Percent of the monsters' fireball damage the agent takes (our choice, the paper does not say: at full
+    damage the scripted reference agent died within ~160-720 steps in every episode). The acid is exempt."""
+    skill: int = 3
+    """Doom skill level 1-5 (ViZDoom's default 3). Skill 1 would halve ALL damage, acid included, with the
+    engine's rounding; `monster_damage_percent` is used instead. Ammo ignores the skill's ammo rules."""
     episode_steps: int = 1000
     """Agent steps per episode before truncation (the paper's "1000 frames", at `frame_skip`)."""
     frame_skip: int = 4
@@ -83,7 +86,11 @@ class Scenario:
             value = getattr(self, f.name)
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ValueError(f"scenario.{f.name} must be an integer, got {value!r}")
-            low = 0 if f.name in ("acid_damage", "monster_respawn_tics", "start_ammo", "monsters") else 1
+            low = (
+                0
+                if f.name in ("acid_damage", "monster_respawn_tics", "start_ammo", "monsters", "monster_damage_percent")
+                else 1
+            )
             if value < low:
                 raise ValueError(f"scenario.{f.name} must be >= {low}, got {value}")
         if not 1 <= self.skill <= 5:
@@ -202,6 +209,9 @@ ACTOR OprlPlayer : DoomPlayer
   Health {s.start_health}
   Player.MaxHealth {s.max_health}
   Player.DisplayName "OprlPlayer"
+  // untyped damage (fireballs) is scaled; the acid's own type must be listed, or it inherits "Normal"
+  DamageFactor "Normal", {s.monster_damage_percent / 100:.2f}
+  DamageFactor "Acid", 1.0
   // the class's slots decide what ViZDoom's AMMOn reports (they override Weapon.SlotNumber)
   Player.WeaponSlot {PISTOL_SLOT}, "OprlPistol"
   Player.WeaponSlot {CLIP_TALLY_SLOT}, "OprlClipTallyWeapon"
@@ -373,7 +383,12 @@ def textmap(s: Scenario) -> str:
     out += sides + lines
     floors = [("NUKAGE1", s.acid_damage, s.acid_interval), ("FLAT5_4", 0, 0), ("FLOOR0_1", 0, 0)]
     for texture, damage, interval in floors:
-        acid = f" damageamount = {damage}; damageinterval = {interval}; leakiness = 0;" if damage else ""
+        # a damage type of its own, so the player's "Normal" damage factor (fireballs) leaves the acid exact
+        acid = (
+            f' damageamount = {damage}; damageinterval = {interval}; damagetype = "Acid"; leakiness = 0;'
+            if damage
+            else ""
+        )
         out.append(
             f'sector {{ heightfloor = 0; heightceiling = 128; texturefloor = "{texture}"; '
             f'textureceiling = "CEIL3_5"; lightlevel = 208;{acid} }}'

@@ -23,6 +23,18 @@ def angle_to(x: float, y: float, angle: float, tx: float, ty: float) -> float:
     return (want - angle + 540.0) % 360.0 - 180.0
 
 
+def steer(view: EngineView, goal: tuple[float, float], attack: bool = False) -> int:
+    """The action that walks towards `goal`: turn on the spot when far off course, else walk (and turn)."""
+    turn = angle_to(view.x, view.y, view.angle, *goal)
+    if abs(turn) > 25:
+        name = "turn_left" if turn > 0 else "turn_right"
+    elif abs(turn) > 6:
+        name = "forward+turn_left" if turn > 0 else "forward+turn_right"
+    else:
+        name = "forward"
+    return _A[name + "+attack" if attack else name]
+
+
 class ScriptedAgent:
     """Heuristic controller; `act(view, reward)` after every step (the reward says what was just picked up).
 
@@ -82,17 +94,8 @@ class ScriptedAgent:
             goal = self._item_goal(view, "medkit")
         elif view.ammo <= 0:
             goal = self._item_goal(view, "clip")
-        if goal is not None and math.dist(goal, (view.x, view.y)) > 6:
-            turn = angle_to(view.x, view.y, view.angle, *goal)
-            if abs(turn) > 25:
-                name = "turn_left" if turn > 0 else "turn_right"
-            elif abs(turn) > 6:
-                name = "forward+turn_left" if turn > 0 else "forward+turn_right"
-            else:
-                name = "forward"
-            if shoot:
-                name += "+attack"
-            return _A.get(name, _A[name.removesuffix("+attack")])
+        if goal is not None and math.dist(goal, (view.x, view.y)) > 12:
+            return steer(view, goal, attack=shoot)
 
         if not monsters:
             return _A["turn_left"]
