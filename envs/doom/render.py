@@ -31,10 +31,12 @@ def preview(
     *,
     resolution: str = "RES_640X480",
     steps: int = 8,
+    turns: int = 0,
     seed: int = 0,
     hud: bool = True,
 ) -> Path:
-    """Writes a colour PNG of the player's view `steps` idle steps after the start (monsters in place)."""
+    """Writes a colour PNG of the player's view `steps` steps after the start, the last `turns` of them
+    turning left (7 turns face north along the corridor); the others shoot, so monsters are in place."""
     scenario = scenario or Scenario()
     game = vzd.DoomGame()
     game.load_config(str(build(scenario)))
@@ -46,8 +48,10 @@ def preview(
     game.init()
     try:
         game.new_episode()
-        for _ in range(steps):
-            game.make_action([0] * len(ACTIONS[0][1]), scenario.frame_skip)
+        buttons = dict(ACTIONS)
+        for i in range(steps):
+            name = "turn_left" if i >= steps - turns else "attack"
+            game.make_action(list(buttons[name]), scenario.frame_skip)
         frame = game.get_state().screen_buffer
     finally:
         game.close()
