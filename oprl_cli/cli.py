@@ -59,12 +59,16 @@ def _tracker(uri: str | None):
 
 @app.command()
 def train(
-    env: Annotated[str, typer.Option(help="Environment: delivery.")] = "delivery",
+    env: Annotated[str, typer.Option(help="Environment: delivery or doom.")] = "delivery",
     scheme: Annotated[str, typer.Option(help="Reward scheme: main, fixed, dynamic, oprl.")] = "main",
     weights: Annotated[
         str | None, typer.Option(help="fixed: one weight per objective, main first, e.g. 0.7,0.3.")
     ] = None,
-    delta: Annotated[float | None, typer.Option(help="dynamic: the threshold delta of eq. (10).")] = None,
+    rule: Annotated[
+        str | None, typer.Option(help="dynamic: eq10 (delivery), eq11 or eq12 (doom; default eq11).")
+    ] = None,
+    delta: Annotated[float | None, typer.Option(help="dynamic: the threshold delta of eqs. (10)-(12).")] = None,
+    m: Annotated[float | None, typer.Option("--m", help="dynamic eq12: the kill weight M.")] = None,
     gamma: Annotated[float | None, typer.Option(help="Discount factor in (0, 1].")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
     budget: Annotated[str, typer.Option(help="Budget from experiments.toml: quick or paper.")] = "quick",
@@ -79,7 +83,13 @@ def train(
         overrides: dict[str, Any] = {"scheme.name": scheme}
         if weights is not None:
             overrides["scheme.weights"] = _parse_weights(weights)
-        for flag, value in (("scheme.delta", delta), ("gamma", gamma), ("seed", seed)):
+        for flag, value in (
+            ("scheme.rule", rule),
+            ("scheme.delta", delta),
+            ("scheme.m", m),
+            ("gamma", gamma),
+            ("seed", seed),
+        ):
             if value is not None:
                 overrides[flag] = value
         overrides.update(parse_set(item) for item in set_ or [])
@@ -203,7 +213,7 @@ class SweepDisplay:
 @app.command()
 def compare(
     what: Annotated[str, typer.Argument(help="What to compare: baselines (every grid of the env).")],
-    env: Annotated[str, typer.Option(help="Environment: delivery.")] = "delivery",
+    env: Annotated[str, typer.Option(help="Environment: delivery or doom.")] = "delivery",
     seeds: Annotated[
         int | None, typer.Option(help="Use seeds 0..N-1 [default: the env's seeds in experiments.toml].")
     ] = None,
@@ -251,7 +261,7 @@ def compare(
 
 @app.command()
 def runs(
-    env: Annotated[str, typer.Option(help="Environment: delivery.")] = "delivery",
+    env: Annotated[str, typer.Option(help="Environment: delivery or doom.")] = "delivery",
     budget: Annotated[str | None, typer.Option(help="Only runs of this budget.")] = None,
     out: Annotated[
         Path | None, typer.Option(help="Also write the listing and the per-setting summary as markdown.")

@@ -22,6 +22,8 @@ from typing import Any
 
 import tomli_w
 
+from envs.doom.scenario import Scenario
+
 
 class ConfigError(ValueError):
     """Bad user input; the CLI prints the message on one line and exits with code 2."""
@@ -29,10 +31,11 @@ class ConfigError(ValueError):
 
 HASH_VERSION = 1
 """Part of every config hash (see RunConfig.config_hash)."""
-ENV_NAMES = ("delivery",)
+ENV_NAMES = ("delivery", "doom")
 SCHEME_NAMES = ("main", "fixed", "dynamic", "oprl")
-LEARNER_NAMES = ("dqn",)
-DYNAMIC_RULES = ("eq10",)
+LEARNER_NAMES = ("dqn", "a2c")
+DYNAMIC_RULES = ("eq10", "eq11", "eq12")
+CNNS = ("small", "nature")
 
 
 def _require(ok: bool, path: str, message: str) -> None:
@@ -75,6 +78,49 @@ class DeliveryConfig:
             _require(getattr(self, name) >= 1, f"{path}.{name}", f"must be >= 1, got {getattr(self, name)}")
         _require(self.charge_ticks >= 0, f"{path}.charge_ticks", "must be >= 0")
         _require(len(self.packages) >= 1, f"{path}.packages", "needs at least one package")
+
+
+@dataclass(frozen=True)
+class DoomConfig:
+    """Constructor settings of `oprl/DoomDefendLineAcid-v0` (`envs/doom/`); defaults = Sec. VI-A.2 + ours."""
+
+    scenario: Scenario = field(default_factory=Scenario)
+    """The scenario's rules (`envs/doom/scenario.py`, one field per rule)."""
+    screen_size: int = 84
+    """Side of the square grayscale observation."""
+
+    def validate(self, path: str) -> None:
+        _require(8 <= self.screen_size <= 480, f"{path}.screen_size", f"must be in 8..480, got {self.screen_size}")
+
+
+@dataclass(frozen=True)
+class A2CConfig:
+    """Advantage actor-critic (Sec. VI-C.1, Appendix C-B): CNN + game features + LSTM, n-step returns."""
+
+    learning_rate: float = 7e-4
+    """RMSprop step size (SB3's A2C default)."""
+    n_steps: int = 20
+    """Vector steps per rollout: the n of the n-step returns and the LSTM's truncated-BPTT length (the paper
+    does not say; 20 ran at 1,687 env steps/s here vs 1,468 for SB3's 5, 16 envs, 2 workers)."""
+    ent_coef: float = 0.01
+    """Entropy bonus."""
+    vf_coef: float = 0.5
+    """Value-loss weight."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip."""
+    cnn: str = "small"
+    """Screen encoder: small (2 conv layers) or nature (3); see `learners/networks.py`."""
+    lstm_hidden: int = 128
+    """LSTM units (Appendix C-B: the CNN's output feeds an LSTM)."""
+
+    def validate(self, path: str) -> None:
+        _require(self.learning_rate > 0, f"{path}.learning_rate", f"must be > 0, got {self.learning_rate}")
+        _require(self.n_steps >= 1, f"{path}.n_steps", f"must be >= 1, got {self.n_steps}")
+        for name in ("ent_coef", "vf_coef"):
+            _require(getattr(self, name) >= 0, f"{path}.{name}", f"must be >= 0, got {getattr(self, name)}")
+        _require(self.max_grad_norm > 0, f"{path}.max_grad_norm", "must be > 0")
+        _require(self.cnn in CNNS, f"{path}.cnn", f"unknown cnn {self.cnn!r}; allowed: {', '.join(CNNS)}")
+        _require(self.lstm_hidden >= 1, f"{path}.lstm_hidden", f"must be >= 1, got {self.lstm_hidden}")
 
 
 @dataclass(frozen=True)
@@ -140,6 +186,8 @@ class OPRLConfig:
     initial_main_weight: float = 0.0
     """If in (0, 1): the weight net starts at w_main = this value in every state (the rest shared
     equally); 0 keeps PyTorch's random init (about 1/d each). Not in the paper."""
+    cnn: str = "small"
+    """Screen encoder of the weight net on image observations (the policy's by default)."""
 
     def validate(self, path: str) -> None:
         _require(
@@ -157,6 +205,7 @@ class OPRLConfig:
         )
         _require(self.learning_rate > 0, f"{path}.learning_rate", "must be > 0")
         _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{path}.hidden", "needs sizes >= 1")
+        _require(self.cnn in CNNS, f"{path}.cnn", f"unknown cnn {self.cnn!r}; allowed: {', '.join(CNNS)}")
 
 
 @dataclass(frozen=True)
@@ -168,9 +217,11 @@ class SchemeConfig:
     weights: tuple[float, ...] = ()
     """`fixed` only: one weight per objective, main objective first."""
     rule: str = "eq10"
-    """`dynamic` only: which hand-designed rule (eq. (10) for charging & delivery)."""
+    """`dynamic` only: which hand-designed rule: eq10 (charging & delivery), eq11 or eq12 (Doom)."""
     delta: float = 9.0
     """`dynamic` only: the threshold delta of the rule."""
+    m: float = 1.0
+    """`dynamic` with eq12 only: the kill weight M of eq. (12)."""
     oprl: OPRLConfig = field(default_factory=OPRLConfig)
     """`oprl` only: the balancer's settings."""
 
@@ -195,6 +246,8 @@ class SchemeConfig:
         """Short label of the swept setting, used in run names."""
         if self.name == "fixed":
             return "w" + "-".join(f"{w:g}" for w in self.weights)
+        if self.name == "dynamic" and self.rule == "eq12":
+            return f"{self.rule}-M{self.m:g}-delta{self.delta:g}"
         if self.name == "dynamic":
             return f"{self.rule}-delta{self.delta:g}"
         if self.name == "oprl":
@@ -210,12 +263,16 @@ class RunConfig:
     """Environment name (see `oprl_cli.registry`)."""
     delivery: DeliveryConfig = field(default_factory=DeliveryConfig)
     """Settings of the charging & delivery game (env `delivery`)."""
+    doom: DoomConfig = field(default_factory=DoomConfig)
+    """Settings of the Doom scenario (env `doom`)."""
     scheme: SchemeConfig = field(default_factory=SchemeConfig)
     """The reward scheme."""
     learner: str = "dqn"
     """The learner; the environment's default when not given."""
     dqn: DQNConfig = field(default_factory=DQNConfig)
     """DQN settings."""
+    a2c: A2CConfig = field(default_factory=A2CConfig)
+    """A2C settings."""
     gamma: float = 0.95
     """Discount factor (0.95 in every OP-RL experiment of the paper)."""
     seed: int = 0
@@ -224,6 +281,8 @@ class RunConfig:
     """Training budget in env steps."""
     n_envs: int = 1
     """Environments stepped in lock-step."""
+    env_workers: int = 0
+    """Worker processes stepping the envs, each pinned to a core (0 = step them in this process)."""
     eval_episodes: int = 1
     """Greedy evaluation episodes at the end of training (the delivery game is deterministic)."""
     torch_threads: int = 1
@@ -248,7 +307,14 @@ class RunConfig:
             _require(value >= 1, name, f"must be >= 1, got {value}")
         _require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
         _require(self.fail_at_step >= 0, "fail_at_step", f"must be >= 0, got {self.fail_at_step}")
+        _require(
+            0 <= self.env_workers <= self.n_envs,
+            "env_workers",
+            f"must be in 0..n_envs ({self.n_envs}), got {self.env_workers}",
+        )
         self.delivery.validate("delivery")
+        self.doom.validate("doom")
+        self.a2c.validate("a2c")
         self.scheme.validate("scheme")
         self.dqn.validate("dqn")
 
@@ -344,7 +410,10 @@ def build(cls: type, data: dict[str, Any], prefix: str = "", source: str = "") -
             kwargs[key] = build(hint, value, f"{path}.", source)
         else:
             kwargs[key] = _coerce(value, hint, path, source)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # a dataclass that checks itself (envs.doom.scenario.Scenario)
+        raise ConfigError(f"{source}{prefix.rstrip('.') or cls.__name__}: {exc}") from None
 
 
 def nest(overrides: dict[str, Any]) -> dict[str, Any]:

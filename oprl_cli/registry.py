@@ -28,6 +28,7 @@ class EnvSpec:
 
 ENV_SPECS: dict[str, EnvSpec] = {
     "delivery": EnvSpec("delivery", "oprl/ChargingDelivery-v0", settings_field="delivery", learner="dqn"),
+    "doom": EnvSpec("doom", "oprl/DoomDefendLineAcid-v0", settings_field="doom", learner="a2c"),
 }
 
 
@@ -76,6 +77,18 @@ def check_config(cfg: RunConfig) -> EnvInfo:
     env.close()
     if cfg.scheme.name == "fixed":
         check_weights(cfg.scheme.weights, info)
+    if cfg.scheme.name == "dynamic":
+        needs = {"eq10": ("battery",), "eq11": ("health",), "eq12": ("health", "ammo")}[cfg.scheme.rule]
+        missing = [n for n in needs if n not in info.feature_names]
+        if missing:
+            raise ConfigError(
+                f"scheme.rule: {cfg.scheme.rule} reads the feature(s) {', '.join(missing)}, which env {cfg.env!r} "
+                f"does not have (it has {', '.join(info.feature_names) or 'none'})"
+            )
+    if cfg.learner == "dqn" and not (
+        isinstance(info.observation_space, gym.spaces.Box) and len(info.observation_space.shape) == 1
+    ):
+        raise ConfigError(f"learner: dqn needs a flat vector observation; env {cfg.env!r} has images: use a2c")
     return info
 
 

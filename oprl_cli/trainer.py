@@ -17,11 +17,15 @@ import numpy as np
 import pandas as pd
 import torch
 
+from oprl_cli import obs as obs_util
 from oprl_cli.balance import RewardScheme, Trajectory, make_scheme
 from oprl_cli.config import RunConfig
+from oprl_cli.learners.a2c import A2C
 from oprl_cli.learners.dqn import DQN
 from oprl_cli.registry import EnvInfo, env_info, make_env
-from oprl_cli.vec_env import SyncVecEnv
+from oprl_cli.vec_env import make_vec_env
+
+Learner = DQN | A2C
 
 LogFn = Callable[[dict[str, float], int], None]
 ProgressFn = Callable[[dict[str, Any]], None]
@@ -41,12 +45,12 @@ class TrainResult:
     episodes: int
     wall_seconds: float
     info: EnvInfo
-    learner: DQN
+    learner: Learner
     scheme: RewardScheme
     evaluation: EvalResult
 
 
-def build(cfg: RunConfig) -> tuple[EnvInfo, RewardScheme, DQN]:
+def build(cfg: RunConfig) -> tuple[EnvInfo, RewardScheme, Learner]:
     """Seed torch and build the scheme and the learner for `cfg` (also used by `oprl eval`)."""
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
@@ -54,31 +58,45 @@ def build(cfg: RunConfig) -> tuple[EnvInfo, RewardScheme, DQN]:
     info = env_info(probe)
     probe.close()
     scheme = make_scheme(cfg.scheme, info, np.random.default_rng([cfg.seed, 1]))
-    learner = DQN(cfg.dqn, info, cfg.gamma, cfg.total_steps, np.random.default_rng([cfg.seed, 0]))
+    if cfg.learner == "a2c":
+        learner: Learner = A2C(cfg.a2c, info, cfg.gamma, cfg.n_envs)
+    else:
+        learner = DQN(cfg.dqn, info, cfg.gamma, cfg.total_steps, np.random.default_rng([cfg.seed, 0]))
     return info, scheme, learner
 
 
 class _Episode:
-    """Per-env recorder of the running episode."""
+    """Per-env recorder of the running episode: its length, its return vector and its REWARDING steps only
+    (all that eq. (8) and the balanced return need; a Doom episode is 1000 screens, a few dozen rewarding)."""
 
-    def __init__(self) -> None:
-        self.obs: list[np.ndarray] = []
+    def __init__(self, reward_dim: int) -> None:
+        self.reward_dim = reward_dim
+        self.obs: list[Any] = []
         self.actions: list[int] = []
         self.rewards: list[np.ndarray] = []
+        self.length = 0
+        self.total = np.zeros(reward_dim)
 
-    def add(self, obs: np.ndarray, action: int, reward: np.ndarray) -> None:
-        self.obs.append(obs)
-        self.actions.append(action)
-        self.rewards.append(reward)
+    def add(self, obs: Any, action: int, reward: np.ndarray) -> None:
+        self.length += 1
+        self.total += reward
+        if reward.any():
+            self.obs.append(obs)
+            self.actions.append(action)
+            self.rewards.append(reward)
 
-    def finish(self) -> Trajectory:
-        traj = Trajectory(np.stack(self.obs), np.asarray(self.actions, dtype=np.int64), np.stack(self.rewards))
-        self.__init__()
+    def finish(self, empty_obs: Any) -> Trajectory:
+        obs = obs_util.stack(self.obs) if self.obs else empty_obs
+        rewards = np.stack(self.rewards) if self.rewards else np.zeros((0, self.reward_dim), np.float32)
+        traj = Trajectory(obs, np.asarray(self.actions, dtype=np.int64), rewards, self.length)
+        self.__init__(self.reward_dim)
         return traj
 
 
 def _balanced_return(scheme: RewardScheme, traj: Trajectory) -> float:
-    r = scheme.scalarize(torch.from_numpy(traj.obs), torch.from_numpy(traj.actions), torch.from_numpy(traj.rewards))
+    if not len(traj.actions):
+        return 0.0
+    r = scheme.scalarize(obs_util.to_tensor(traj.obs), torch.from_numpy(traj.actions), torch.from_numpy(traj.rewards))
     return float(r.sum())
 
 
@@ -87,9 +105,10 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
     log = log or (lambda metrics, step: None)
     info, scheme, learner = build(cfg)
     names = info.objective_names
-    venv = SyncVecEnv([lambda: make_env(cfg)] * cfg.n_envs)
+    venv = make_vec_env(cfg)
     obs, _ = venv.reset(seed=cfg.seed)
-    running = [_Episode() for _ in range(cfg.n_envs)]
+    empty_obs = obs_util.index(obs, slice(0, 0))
+    running = [_Episode(info.reward_dim) for _ in range(cfg.n_envs)]
     recent_main: deque[float] = deque(maxlen=20)
     window: dict[str, list[float]] = {}
     env_steps = episodes = 0
@@ -100,9 +119,9 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
             # 1. act in the envs with the learner's exploring policy
             actions = learner.act(obs, env_steps)
             step = venv.step(actions)
-            learner.storage.add(obs, actions, step.rewards, step.final_obs, step.terminated)
+            learner.observe(obs, actions, step)
             for i, ep in enumerate(running):
-                ep.add(obs[i], int(actions[i]), step.rewards[i])
+                ep.add(obs_util.index(obs, i), int(actions[i]), step.rewards[i])
             obs = step.obs
             before, env_steps = env_steps, env_steps + cfg.n_envs
             if 0 < cfg.fail_at_step <= env_steps:
@@ -110,13 +129,13 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
 
             # 2. finished episodes go to the scheme (OP-RL's trajectory buffer) and to tracking
             for i in np.flatnonzero(step.terminated | step.truncated):
-                traj = running[i].finish()
+                traj = running[i].finish(empty_obs)
                 scheme.observe_episode(traj)
                 totals = traj.rewards.sum(axis=0)
                 episodes += 1
                 recent_main.append(float(totals[0]))
                 ep_metrics = {f"rollout/{n}": float(v) for n, v in zip(names, totals, strict=True)}
-                ep_metrics["rollout/ep_len"] = float(len(traj.actions))
+                ep_metrics["rollout/ep_len"] = float(traj.length)
                 ep_metrics["rollout/balanced_return"] = _balanced_return(scheme, traj)
                 log(ep_metrics, env_steps)
 
@@ -133,7 +152,8 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
             now = time.perf_counter()
             if env_steps - last_log_steps >= cfg.log_interval or env_steps >= cfg.total_steps:
                 metrics = {k: float(np.mean(v)) for k, v in window.items()}
-                metrics["rollout/epsilon"] = learner.epsilon(env_steps)
+                if isinstance(learner, DQN):
+                    metrics["rollout/epsilon"] = learner.epsilon(env_steps)
                 metrics["perf/sps"] = (env_steps - last_log_steps) / max(now - last_log_time, 1e-9)
                 log(metrics, env_steps)
                 window.clear()
@@ -157,7 +177,7 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
     return TrainResult(env_steps, episodes, wall, info, learner, scheme, evaluation)
 
 
-def evaluate(cfg: RunConfig, info: EnvInfo, learner: DQN, scheme: RewardScheme, episodes: int) -> EvalResult:
+def evaluate(cfg: RunConfig, info: EnvInfo, learner: Learner, scheme: RewardScheme, episodes: int) -> EvalResult:
     """Greedy episodes (no exploration); returns per-objective means and a step-by-step trace."""
     env = make_env(cfg)
     names = info.objective_names
@@ -166,12 +186,14 @@ def evaluate(cfg: RunConfig, info: EnvInfo, learner: DQN, scheme: RewardScheme, 
     try:
         for episode in range(episodes):
             obs, state = env.reset(seed=cfg.seed + 10_000 + episode)
+            policy = learner.policy()
             done, t, ret_w = False, 0, 0.0
             total = np.zeros(info.reward_dim)
             while not done:
-                action = int(learner.act(obs[None], None)[0])
+                action = policy(obs)
                 with torch.no_grad():
-                    w = scheme.weights(torch.from_numpy(obs[None]), torch.tensor([action]))[0].numpy()
+                    batch = obs_util.to_tensor(obs_util.stack([obs]))
+                    w = scheme.weights(batch, torch.tensor([action]))[0].numpy()
                 next_obs, reward, term, trunc, next_state = env.step(action)
                 row = {"episode": episode, "step": t, **_scalars(state), "action": action}
                 row.update({f"w_{n}": float(v) for n, v in zip(names, w, strict=True)})

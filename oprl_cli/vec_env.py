@@ -7,11 +7,15 @@ from the real next state (SB3 issue #633) and no extra reset step is ever taken.
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import os
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
+
+from oprl_cli import obs as obs_util
 
 
 class StepBatch(NamedTuple):
@@ -38,7 +42,7 @@ class SyncVecEnv:
 
     def reset(self, seed: int) -> tuple[np.ndarray, list[dict[str, Any]]]:
         results = [env.reset(seed=seed + i) for i, env in enumerate(self.envs)]
-        return np.stack([o for o, _ in results]), [i for _, i in results]
+        return obs_util.stack([o for o, _ in results]), [i for _, i in results]
 
     def step(self, actions: np.ndarray) -> StepBatch:
         obs, final, rewards, terms, truncs, infos, resets = [], [], [], [], [], [], []
@@ -55,11 +59,11 @@ class SyncVecEnv:
             infos.append(info)
             resets.append(reset_info)
         return StepBatch(
-            np.stack(obs),
+            obs_util.stack(obs),
             np.asarray(rewards, dtype=np.float32),
             np.asarray(terms, dtype=bool),
             np.asarray(truncs, dtype=bool),
-            np.stack(final),
+            obs_util.stack(final),
             infos,
             resets,
         )
@@ -67,3 +71,112 @@ class SyncVecEnv:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+def _worker(remote, parent_remote, cfg, indices: list[int], cpu: int | None) -> None:
+    """A worker process: pinned to `cpu` (engine processes it starts inherit the pin), steps its envs."""
+    import torch
+
+    parent_remote.close()
+    torch.set_num_threads(1)  # DESIGN.md: with env workers, two torch threads collapsed throughput
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+    from oprl_cli.registry import make_env
+
+    venv = SyncVecEnv([lambda: make_env(cfg)] * len(indices))
+    try:
+        while True:
+            command, data = remote.recv()
+            if command == "reset":
+                results = [env.reset(seed=data + i) for i, env in zip(indices, venv.envs, strict=True)]
+                remote.send((obs_util.stack([o for o, _ in results]), [i for _, i in results]))
+            elif command == "step":
+                step = venv.step(data)
+                # the true final observations differ from `obs` only where an episode ended: send those rows
+                ended = np.flatnonzero(step.terminated | step.truncated)
+                remote.send(step._replace(final_obs=(ended, obs_util.index(step.final_obs, ended))))
+            elif command == "close":
+                break
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        venv.close()
+        remote.close()
+
+
+class ProcVecEnv:
+    """`n` envs split over `workers` processes, worker w pinned to core w (mod the usable cores).
+
+    Same interface and semantics as SyncVecEnv (same-step autoreset, `final_obs`); env i is seeded
+    seed + i, whichever worker holds it, so results do not depend on the number of workers.
+    """
+
+    def __init__(self, cfg, n_envs: int, workers: int):
+        ctx = mp.get_context("spawn")
+        cores = sorted(os.sched_getaffinity(0))
+        splits = [list(part) for part in np.array_split(np.arange(n_envs), workers)]
+        self.num_envs = n_envs
+        self.bounds = np.cumsum([0] + [len(s) for s in splits])
+        self.remotes, self.procs = [], []
+        for w, indices in enumerate(splits):
+            remote, child = ctx.Pipe()
+            proc = ctx.Process(
+                target=_worker, args=(child, remote, cfg, [int(i) for i in indices], cores[w % len(cores)]), daemon=True
+            )
+            proc.start()
+            child.close()
+            self.remotes.append(remote)
+            self.procs.append(proc)
+
+    def reset(self, seed: int) -> tuple[Any, list[dict[str, Any]]]:
+        for remote in self.remotes:
+            remote.send(("reset", seed))
+        parts = [remote.recv() for remote in self.remotes]
+        return obs_util.concat([o for o, _ in parts]), [i for _, infos in parts for i in infos]
+
+    def step(self, actions: np.ndarray) -> StepBatch:
+        bounds = self.bounds
+        for w, remote in enumerate(self.remotes):
+            remote.send(("step", actions[bounds[w] : bounds[w + 1]]))
+        parts = [remote.recv() for remote in self.remotes]
+        obs = obs_util.concat([p.obs for p in parts])
+        final = obs_util.tree_map(np.copy, obs)
+        for start, p in zip(self.bounds, parts, strict=False):
+            ended, rows = p.final_obs
+            if len(ended):
+                if isinstance(final, dict):
+                    for key in final:
+                        final[key][start + ended] = rows[key]
+                else:
+                    final[start + ended] = rows
+        return StepBatch(
+            obs,
+            np.concatenate([p.rewards for p in parts]),
+            np.concatenate([p.terminated for p in parts]),
+            np.concatenate([p.truncated for p in parts]),
+            final,
+            [i for p in parts for i in p.infos],
+            [i for p in parts for i in p.reset_infos],
+        )
+
+    def close(self) -> None:
+        for remote in self.remotes:
+            try:
+                remote.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self.procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.terminate()
+        for remote in self.remotes:
+            remote.close()
+
+
+def make_vec_env(cfg) -> SyncVecEnv | ProcVecEnv:
+    """The vectorised env of a run: in this process, or over `cfg.env_workers` pinned worker processes."""
+    if cfg.env_workers:
+        return ProcVecEnv(cfg, cfg.n_envs, cfg.env_workers)
+    from oprl_cli.registry import make_env
+
+    return SyncVecEnv([lambda: make_env(cfg)] * cfg.n_envs)

@@ -114,14 +114,16 @@ class DoomDefendLineAcidEnv(gym.Env):
         self.observation_space = spaces.Dict(
             {
                 "screen": spaces.Box(0, 255, (1, screen_size, screen_size), np.uint8),
-                # health, ammo, then per-step counts (a handful at most: 100 is a loose bound)
+                # health, ammo, then this step's counts: at most one event per game tic
                 "features": spaces.Box(
                     np.zeros(len(self.feature_names), np.float32),
-                    np.array([self.scenario.max_health, self.scenario.max_ammo, 100, 100, 100], np.float32),
+                    np.array(
+                        [self.scenario.max_health, self.scenario.max_ammo, *[self.scenario.frame_skip] * 3], np.float32
+                    ),
                 ),
             }
         )
-        self.reward_space = spaces.Box(0.0, 100.0, (len(self.objective_names),), np.float32)
+        self.reward_space = spaces.Box(0.0, float(self.scenario.frame_skip), (len(self.objective_names),), np.float32)
         self.reward_dim = len(self.objective_names)
         self._buttons = [list(b) for _, b in ACTIONS]
 

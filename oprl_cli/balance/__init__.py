@@ -21,7 +21,7 @@ def make_scheme(cfg: SchemeConfig, info: EnvInfo, rng: np.random.Generator) -> R
         return FixedWeights(cfg.weights)
     if cfg.name == "dynamic":
         return DynamicRule(
-            DYNAMIC_RULES[cfg.rule](cfg.delta), lambda obs, name: feature(obs, info, name), info.reward_dim
+            DYNAMIC_RULES[cfg.rule](cfg.delta, cfg.m), lambda obs, name: feature(obs, info, name), info.reward_dim
         )
     if cfg.name == "oprl":
         from oprl_cli.balance.oprl import OPRL

@@ -2,21 +2,30 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+
+from oprl_cli import obs as obs_util
 
 
 class Trajectory(NamedTuple):
     """One full episode as the trainer saw it."""
 
-    obs: np.ndarray
-    """[T, *obs_shape] observations at which each action was taken."""
+    obs: Any
+    """[T, *obs_shape] observations at which each action was taken (a dict of arrays for Dict spaces)."""
     actions: np.ndarray
     """[T] actions."""
     rewards: np.ndarray
     """[T, reward_dim] reward vectors."""
+    length: int = -1
+    """Steps in the episode. The trainer passes only its REWARDING steps as rows (a zero reward vector
+    adds nothing to sum_t w(s_t, a_t) . r_t, eq. (8)), so `length` may exceed the rows; -1 = the rows."""
+
+    @property
+    def returns(self) -> np.ndarray:
+        return self.rewards.sum(axis=0)
 
 
 class RewardScheme:
@@ -32,10 +41,19 @@ class RewardScheme:
         """[batch, reward_dim] weights of each state-action pair."""
         raise NotImplementedError
 
-    def scalarize(self, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
-        """r_w(s, a) = sum_i w_i(s, a) * r_i(s, a), the balanced reward of eq. (4)."""
+    def scalarize(self, obs, actions: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
+        """r_w(s, a) = sum_i w_i(s, a) * r_i(s, a), the balanced reward of eq. (4).
+
+        Weights are computed only where the reward vector is non-zero (elsewhere r_w = 0 whatever w is):
+        Doom's rewards are sparse, so OP-RL's CNN weight net runs on a few rows per rollout, not all.
+        """
         with torch.no_grad():
-            return (self.weights(obs, actions) * rewards).sum(-1)
+            rows = rewards.ne(0).any(-1).nonzero().squeeze(-1)
+            out = torch.zeros(len(rewards))
+            if len(rows):
+                w = self.weights(obs_util.index(obs, rows), actions[rows])
+                out[rows] = (w * rewards[rows]).sum(-1)
+            return out
 
     def observe_episode(self, trajectory: Trajectory) -> None:
         """Called by the trainer with every finished episode."""

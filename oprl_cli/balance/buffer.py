@@ -13,6 +13,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from oprl_cli import obs as obs_util
 from oprl_cli.balance.base import Trajectory
 from oprl_cli.balance.op_pareto import dominance_matrix, top_k
 
@@ -20,7 +21,8 @@ from oprl_cli.balance.op_pareto import dominance_matrix, top_k
 class Packed(NamedTuple):
     """The buffer's rewarding transitions, concatenated, as tensors."""
 
-    obs: torch.Tensor
+    obs: object
+    """A tensor, or a dict of tensors for Dict observation spaces."""
     actions: torch.Tensor
     rewards: torch.Tensor
     offsets: np.ndarray
@@ -47,9 +49,9 @@ class TrajectoryBuffer:
     def add(self, traj: Trajectory) -> None:
         if self.full:
             raise RuntimeError("trajectory buffer is full; retain() before adding")
-        keep = np.any(traj.rewards != 0, axis=1)
+        keep = np.flatnonzero(np.any(traj.rewards != 0, axis=1))
         self.returns.append(traj.rewards.sum(axis=0).astype(np.float64))
-        self.rows.append((traj.obs[keep], traj.actions[keep], traj.rewards[keep]))
+        self.rows.append((obs_util.index(traj.obs, keep), traj.actions[keep], traj.rewards[keep]))
         self.born.append(self._count)
         self._count += 1
 
@@ -73,7 +75,11 @@ class TrajectoryBuffer:
     def pack(self) -> Packed:
         counts = np.array([len(a) for _, a, _ in self.rows])
         offsets = np.concatenate([[0], np.cumsum(counts)])
-        obs = torch.from_numpy(np.concatenate([o for o, _, _ in self.rows]).astype(np.float32))
+        # screens stay uint8 (the encoder scales them); everything else becomes float32
+        obs = obs_util.tree_map(
+            lambda a: torch.from_numpy(a if a.dtype == np.uint8 else a.astype(np.float32)),
+            obs_util.concat([o for o, _, _ in self.rows]),
+        )
         actions = torch.from_numpy(np.concatenate([a for _, a, _ in self.rows]).astype(np.int64))
         rewards = torch.from_numpy(np.concatenate([r for _, _, r in self.rows]).astype(np.float32))
         return Packed(obs, actions, rewards, offsets)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from oprl_cli import obs as obs_util
 from oprl_cli.balance.base import RewardScheme, Trajectory
 from oprl_cli.balance.buffer import Packed, TrajectoryBuffer
 from oprl_cli.balance.weight_net import WeightNet
@@ -36,6 +37,7 @@ class OPRL(RewardScheme):
             info.reward_dim,
             cfg.hidden,
             initial_main_weight=cfg.initial_main_weight or None,
+            cnn=cfg.cnn,
         )
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate, fused=True)
         self.buffer = TrajectoryBuffer(cfg.capacity)
@@ -61,7 +63,9 @@ class OPRL(RewardScheme):
         seg = np.repeat(np.arange(len(ids)), counts)
         rows = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) + np.arange(counts.sum())
         rows_t = torch.from_numpy(rows)
-        per_step = (self.net(packed.obs[rows_t], packed.actions[rows_t]) * packed.rewards[rows_t]).sum(-1)
+        per_step = (self.net(obs_util.index(packed.obs, rows_t), packed.actions[rows_t]) * packed.rewards[rows_t]).sum(
+            -1
+        )
         return torch.zeros(len(ids)).index_add(0, torch.from_numpy(seg), per_step)
 
     def update(self) -> dict[str, float]:

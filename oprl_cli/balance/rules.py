@@ -43,7 +43,7 @@ class DynamicRule(RewardScheme):
         return self.rule(lambda name: self.feature(obs, name))
 
 
-def eq10(delta: float) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
+def eq10(delta: float, m: float = 1.0) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
     """Eq. (10): w_d = 1, w_c = -1 if battery >= delta, else w_d = -1, w_c = 1.
 
     The battery is the one at which the action is taken (w is a function of (s, a)).
@@ -57,4 +57,30 @@ def eq10(delta: float) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor
     return rule
 
 
-DYNAMIC_RULES = {"eq10": eq10}
+def eq11(delta: float, m: float = 1.0) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
+    """Eq. (11) (Doom): w_km = w_cc = -w_cm = 1 if health > delta, else -1."""
+
+    def rule(feature: Callable[[str], torch.Tensor]) -> torch.Tensor:
+        sign = torch.where(feature("health") > delta, 1.0, -1.0)
+        return torch.stack([sign, sign, -sign], dim=-1)
+
+    return rule
+
+
+def eq12(delta: float, m: float = 1.0) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
+    """Eq. (12) (Doom): if health h > delta: w_km = M, w_cc = 2 / (c + 1), w_cm = -1;
+    else w_km = -M, w_cc = -1, w_cm = 10 / (h + 1), with c the ammo."""
+
+    def rule(feature: Callable[[str], torch.Tensor]) -> torch.Tensor:
+        h, c = feature("health").float(), feature("ammo").float()
+        high = h > delta
+        w_km = torch.where(high, m, -m)
+        w_cc = torch.where(high, 2.0 / (c + 1.0), -1.0)
+        w_cm = torch.where(high, -1.0, 10.0 / (h + 1.0))
+        return torch.stack([w_km, w_cc, w_cm], dim=-1)
+
+    return rule
+
+
+DYNAMIC_RULES = {"eq10": eq10, "eq11": eq11, "eq12": eq12}
+"""name -> rule factory `(delta, m) -> rule`; eq. (10) reads "battery", eqs. (11)-(12) "health" and "ammo"."""

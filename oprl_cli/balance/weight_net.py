@@ -24,10 +24,13 @@ class WeightNet(nn.Module):
         reward_dim: int,
         hidden: Sequence[int],
         initial_main_weight: float | None = None,
+        cnn: str = "small",
     ):
         super().__init__()
         self.n_actions = n_actions
-        self.encoder, dim = obs_encoder(obs_space)
+        # on Doom: the policy's CNN + features encoder (without its LSTM: the buffer keeps single rewarding
+        # steps, not sequences; Sec. V-A)
+        self.encoder, dim = obs_encoder(obs_space, cnn)
         self.head = mlp(dim + n_actions, hidden, reward_dim)
         if initial_main_weight is not None and reward_dim > 1:
             # Start from w = (p, (1-p)/(d-1), ...) in every state: the balanced reward begins close

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch.nn import functional as F
@@ -32,10 +34,6 @@ class DQN:
         self.replay = ReplayBuffer(cfg.buffer_size, info.observation_space.shape, info.reward_dim)
         self.n_updates = 0
 
-    @property
-    def storage(self) -> ReplayBuffer:
-        return self.replay
-
     def epsilon(self, env_steps: int) -> float:
         c = self.cfg
         frac = min(1.0, env_steps / (c.exploration_fraction * self.total_steps))
@@ -49,6 +47,14 @@ class DQN:
             return greedy
         explore = self.rng.random(len(greedy)) < self.epsilon(env_steps)
         return np.where(explore, self.rng.integers(0, self.n_actions, size=len(greedy)), greedy)
+
+    def observe(self, obs: np.ndarray, actions: np.ndarray, step) -> None:
+        """Store the vector step (a `StepBatch`) that followed `act(obs)`; s' is the TRUE next state."""
+        self.replay.add(obs, actions, step.rewards, step.final_obs, step.terminated)
+
+    def policy(self, deterministic: bool = True) -> Callable[[np.ndarray], int]:
+        """The greedy single-env policy used by evaluation."""
+        return lambda obs: int(self.act(obs[None], None)[0])
 
     def updates_due(self, steps_before: int, steps_after: int) -> int:
         """Gradient steps to run after the env steps (steps_before, steps_after]."""

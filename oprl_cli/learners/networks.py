@@ -24,11 +24,52 @@ class BoxScaler(nn.Module):
         return (obs.flatten(1) - self.low) * self.scale
 
 
-def obs_encoder(space: spaces.Space) -> tuple[nn.Module, int]:
+CNNS = ("small", "nature")
+
+
+def conv_stack(channels: int, cnn: str) -> nn.Sequential:
+    """`small`: 2 conv layers (16, 32 filters), the cheap default measured in DESIGN.md (~1,580 env
+    steps/s with an LSTM on 2 cores); `nature`: the 3-layer DQN-Nature CNN (~950 env steps/s)."""
+    if cnn == "small":
+        return nn.Sequential(
+            nn.Conv2d(channels, 16, 8, stride=4), nn.ReLU(), nn.Conv2d(16, 32, 4, stride=2), nn.ReLU(), nn.Flatten()
+        )
+    if cnn == "nature":
+        return nn.Sequential(
+            nn.Conv2d(channels, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(), nn.Flatten(),
+        )  # fmt: skip
+    raise ValueError(f"unknown cnn {cnn!r}; allowed: {', '.join(CNNS)}")
+
+
+class ScreenAndFeatures(nn.Module):
+    """A Dict observation {"screen": uint8 (C, H, W), "features": flat Box}: CNN on the screen (scaled to
+    [0, 1]) -> `screen_dim` units, concatenated with the scaled game features (Appendix C-B)."""
+
+    def __init__(self, space: spaces.Dict, cnn: str = "small", screen_dim: int = 256):
+        super().__init__()
+        channels, height, width = space["screen"].shape
+        self.conv = conv_stack(channels, cnn)
+        with torch.no_grad():
+            flat = self.conv(torch.zeros(1, channels, height, width)).shape[1]
+        self.fc = nn.Sequential(nn.Linear(flat, screen_dim), nn.ReLU())
+        self.features = BoxScaler(space["features"])
+        self.out_dim = screen_dim + int(space["features"].shape[0])
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        screen = obs["screen"].float() * (1.0 / 255.0)
+        return torch.cat([self.fc(self.conv(screen)), self.features(obs["features"].float())], dim=-1)
+
+
+def obs_encoder(space: spaces.Space, cnn: str = "small") -> tuple[nn.Module, int]:
     """Preprocessing chosen from the observation space; returns (module, output size)."""
     if isinstance(space, spaces.Box) and len(space.shape) == 1:
         return BoxScaler(space), int(space.shape[0])
-    raise ValueError(f"no encoder for observation space {space}; flat Box spaces are supported")
+    if isinstance(space, spaces.Dict) and set(space.spaces) == {"screen", "features"}:
+        encoder = ScreenAndFeatures(space, cnn)
+        return encoder, encoder.out_dim
+    raise ValueError(f"no encoder for observation space {space}; flat Box or Dict(screen, features) are supported")
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
