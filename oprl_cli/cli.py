@@ -155,6 +155,10 @@ def _summary(cfg, outcome, uri: str) -> None:
 def eval_(
     run_id: Annotated[str, typer.Argument(help="MLflow run id of a finished training run.")],
     episodes: Annotated[int, typer.Option(help="Greedy evaluation episodes (>= 1).")] = 1,
+    record: Annotated[
+        bool,
+        typer.Option("--record", help="Also store a GIF of episode 1 with the counters (artifact eval/episode.gif)."),
+    ] = False,
     tracking_uri: TrackingUri = None,
 ) -> None:
     """Evaluate a run's saved policy greedily and log `eval/` metrics to the same run."""
@@ -163,7 +167,7 @@ def eval_(
     from oprl_cli.runner import evaluate_run
 
     try:
-        cfg, evaluation, _ = evaluate_run(_tracker(tracking_uri), run_id, episodes)
+        cfg, evaluation, _ = evaluate_run(_tracker(tracking_uri), run_id, episodes, record=record)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     table = Table(title=f"{cfg.run_name}  (run {run_id}), {episodes} greedy episode(s)")
@@ -172,6 +176,10 @@ def eval_(
     for key, value in evaluation.metrics.items():
         table.add_row(key, f"{value:.3g}")
     console.print(table)
+    if record:
+        console.print(
+            f"recorded episode 1 ({len(evaluation.frames)} frames): artifact eval/episode.gif of run {run_id}"
+        )
 
 
 COMPARISONS = ("baselines",)
@@ -312,7 +320,7 @@ def _rich_table(title: str, frame) -> Table:
 
 @app.command()
 def table(
-    env: Annotated[str, typer.Option(help="Environment: delivery, or all.")] = "delivery",
+    env: Annotated[str, typer.Option(help="Environment: delivery, doom, or all.")] = "delivery",
     format: Annotated[str, typer.Option("--format", help="Table files: markdown, csv or latex.")] = "markdown",
     out: Annotated[Path, typer.Option(help="Results folder; tables go to <out>/<env>/.")] = Path("results"),
     budget: Annotated[str | None, typer.Option(help="Budget of the runs [default: that of the newest sweep].")] = None,

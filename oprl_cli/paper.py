@@ -44,3 +44,28 @@ BASELINE_CLAIMS: dict[tuple[str, str], str] = {
     ("fixed", "w0.1-0.9"): "charges all the time (Fig. 7)",
     ("oprl", "M300-K150"): "10 deliveries (Sec. VI-B.2); 11 in Table I",
 }
+
+# Table III (Sec. VI-C.4): Doom, (kills, clips, medkits) per dynamic setting, human players and OP-RL.
+# Keys are oprl's setting labels (`SchemeConfig.setting`).
+TABLE3: dict[str, tuple[int, int, int]] = {
+    "eq11-delta5": (36, 17, 4),
+    "eq11-delta8": (24, 13, 4),
+    "eq11-delta10": (60, 32, 8),
+    "eq11-delta12": (28, 15, 9),
+    "eq11-delta20": (6, 5, 10),
+    "eq12-M1-delta10": (22, 25, 9),
+    "eq12-M3-delta10": (50, 23, 7),
+    "eq12-M5-delta10": (52, 20, 10),
+}
+TABLE3_HUMAN: tuple[int, int, int] = (67, 34, 20)
+TABLE3_OPRL: tuple[int, int, int] = (84, 29, 10)
+
+# Sec. VI-C.2-3 and Fig. 8 give the Doom baselines only in words.
+DOOM_BASELINE_CLAIMS: dict[tuple[str, str], str] = {
+    ("main", "gamma0.9"): "below OP-RL; OP-RL gives a marginal improvement (Sec. VI-C.2, Fig. 8a)",
+    ("main", "gamma0.95"): "below OP-RL; OP-RL gives a marginal improvement (Sec. VI-C.2, Fig. 8a)",
+    ("main", "gamma0.99"): "below OP-RL; OP-RL gives a marginal improvement (Sec. VI-C.2, Fig. 8a)",
+    ("fixed", "w0.6-0.2-0.2"): "only slightly better than main-only; fights, dies (Sec. VI-C.3)",
+    ("fixed", "w0.4-0.2-0.4"): "even worse; collects medkits rather than fight (Sec. VI-C.3)",
+    ("oprl", "M500-K150"): "84 kills, 29 clips, 10 medkits (Table III)",
+}

@@ -42,10 +42,12 @@ class EnvInfo(NamedTuple):
     feature_names: tuple[str, ...]
 
 
-def make_env(cfg: RunConfig) -> gym.Env:
+def make_env(cfg: RunConfig, render_mode: str | None = None) -> gym.Env:
     """Build `cfg.env` with its constructor settings from `cfg`."""
     spec = ENV_SPECS[cfg.env]
     kwargs = dataclasses.asdict(getattr(cfg, spec.settings_field))
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
     # The passive checker expects scalar rewards; ours are vectors (MO-Gymnasium convention).
     return gym.make(spec.gym_id, disable_env_checker=True, **kwargs)
 

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from oprl_cli.balance import has_network
-from oprl_cli.config import RunConfig, from_toml
+from oprl_cli.config import ConfigError, RunConfig, from_toml
+from oprl_cli.registry import make_env
 from oprl_cli.tracking import RunHandle, Tracker
 from oprl_cli.trainer import EvalResult, ProgressFn, build, evaluate, train
 
@@ -78,15 +79,30 @@ def execute(
     )
 
 
-def evaluate_run(tracker: Tracker, run_id: str, episodes: int) -> tuple[RunConfig, EvalResult, Any]:
-    """Load a run's policy (and weight net), evaluate it greedily, log `eval/` metrics to it."""
+def evaluate_run(
+    tracker: Tracker, run_id: str, episodes: int, record: bool = False
+) -> tuple[RunConfig, EvalResult, Any]:
+    """Load a run's policy (and weight net), evaluate it greedily, log `eval/` metrics to it; with `record`,
+    also a GIF of the first episode with the objective counters drawn on it (artifact `eval/episode.gif`)."""
     handle, run = tracker.open_run(run_id)
     cfg = from_toml(tracker.download_text(run_id, "config.toml"))
+    if record:
+        probe = make_env(cfg)
+        modes = probe.metadata.get("render_modes", [])
+        probe.close()
+        if "rgb_array" not in modes:
+            raise ConfigError(
+                f"--record: env {cfg.env!r} cannot render frames (render modes: {', '.join(modes) or 'none'})"
+            )
     info, scheme, learner = build(cfg)
     learner.load_policy_state(tracker.download_torch(run_id, "policy.pt"))
     if has_network(scheme):
         scheme.net.load_state_dict(tracker.download_torch(run_id, "weight_net.pt"))
-    evaluation = evaluate(cfg, info, learner, scheme, episodes)
+    evaluation = evaluate(cfg, info, learner, scheme, episodes, record=record)
     step = int(run.data.tags.get("env_steps", cfg.total_steps))
     _log_evaluation(handle, evaluation, step, f"eval/trace_{episodes}ep.csv")
+    if record:
+        from oprl_cli.recording import episode_gif
+
+        handle.log_bytes(episode_gif(evaluation.frames, evaluation.trace, info.objective_names), "eval/episode.gif")
     return cfg, evaluation, run

@@ -175,9 +175,13 @@ class RunHandle:
     def log_torch(self, state: Any, artifact_path: str) -> None:
         buf = io.BytesIO()
         torch.save(state, buf)
+        self.log_bytes(buf.getvalue(), artifact_path)
+
+    def log_bytes(self, data: bytes, artifact_path: str) -> None:
+        """Store `data` as the artifact file `artifact_path` (e.g. a recorded episode's GIF)."""
         with tempfile.TemporaryDirectory() as tmp:
             local = Path(tmp) / Path(artifact_path).name
-            local.write_bytes(buf.getvalue())
+            local.write_bytes(data)
             parent = str(Path(artifact_path).parent)
             self.client.log_artifact(self.run_id, str(local), None if parent == "." else parent)
 

@@ -37,6 +37,8 @@ class EvalResult:
     """`eval/<objective>` means over episodes, plus `eval/ep_len` and `eval/balanced_return`."""
     trace: pd.DataFrame
     """One row per step: state at the decision, action, weight per objective, reward vector."""
+    frames: list[np.ndarray] | None = None
+    """With `record`: the RGB frame before each step of episode 0, and the last one."""
 
 
 @dataclass
@@ -177,9 +179,13 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
     return TrainResult(env_steps, episodes, wall, info, learner, scheme, evaluation)
 
 
-def evaluate(cfg: RunConfig, info: EnvInfo, learner: Learner, scheme: RewardScheme, episodes: int) -> EvalResult:
-    """Greedy episodes (no exploration); returns per-objective means and a step-by-step trace."""
-    env = make_env(cfg)
+def evaluate(
+    cfg: RunConfig, info: EnvInfo, learner: Learner, scheme: RewardScheme, episodes: int, record: bool = False
+) -> EvalResult:
+    """Greedy episodes (no exploration); returns per-objective means, a step-by-step trace and, with
+    `record`, the frames of the first episode."""
+    env = make_env(cfg, render_mode="rgb_array" if record else None)
+    frames: list[np.ndarray] | None = [] if record else None
     names = info.objective_names
     rows: list[dict[str, Any]] = []
     totals, lengths, balanced = [], [], []
@@ -190,6 +196,8 @@ def evaluate(cfg: RunConfig, info: EnvInfo, learner: Learner, scheme: RewardSche
             done, t, ret_w = False, 0, 0.0
             total = np.zeros(info.reward_dim)
             while not done:
+                if frames is not None and episode == 0:
+                    frames.append(env.render())
                 action = policy(obs)
                 with torch.no_grad():
                     batch = obs_util.to_tensor(obs_util.stack([obs]))
@@ -202,6 +210,8 @@ def evaluate(cfg: RunConfig, info: EnvInfo, learner: Learner, scheme: RewardSche
                 total += reward
                 ret_w += float(np.dot(w, reward))
                 obs, state, done, t = next_obs, next_state, term or trunc, t + 1
+            if frames is not None and episode == 0:
+                frames.append(env.render())
             totals.append(total)
             lengths.append(t)
             balanced.append(ret_w)
@@ -211,7 +221,7 @@ def evaluate(cfg: RunConfig, info: EnvInfo, learner: Learner, scheme: RewardSche
     metrics = {f"eval/{n}": float(v) for n, v in zip(names, mean, strict=True)}
     metrics["eval/ep_len"] = float(np.mean(lengths))
     metrics["eval/balanced_return"] = float(np.mean(balanced))
-    return EvalResult(metrics, pd.DataFrame(rows))
+    return EvalResult(metrics, pd.DataFrame(rows), frames)
 
 
 def _scalars(info: dict[str, Any]) -> dict[str, Any]:

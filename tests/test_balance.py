@@ -76,3 +76,44 @@ def test_weight_net_outputs_a_simplex_and_learns_a_planted_ordering():
     metrics = scheme.update()
     assert metrics["balancer/pair_accuracy"] >= 0.95
     assert len(scheme.buffer) == cfg.retain and not scheme.ready()
+
+
+DOOM = EnvInfo(
+    spaces.Dict(
+        {
+            "screen": spaces.Box(0, 255, (1, 36, 36), np.uint8),
+            "features": spaces.Box(0, 40, (5,), np.float32),
+        }
+    ),
+    spaces.Discrete(11),
+    3,
+    ("kills", "clips", "medkits"),
+    ("health", "ammo", "kills", "clips", "medkits"),
+)
+
+
+def doom_obs(*health_ammo):
+    features = torch.tensor([[h, c, 0.0, 0.0, 0.0] for h, c in health_ammo])
+    return {"screen": torch.zeros(len(health_ammo), 1, 36, 36, dtype=torch.uint8), "features": features}
+
+
+def test_eq11_switches_on_health():
+    scheme = make_scheme(SchemeConfig(name="dynamic", rule="eq11", delta=10), DOOM, np.random.default_rng(0))
+    w = scheme.weights(doom_obs((11, 0), (10, 5)), torch.zeros(2, dtype=torch.long))
+    assert w.tolist() == [[1, 1, -1], [-1, -1, 1]]  # h > delta fights; otherwise heals
+
+
+def test_eq12_by_hand():
+    scheme = make_scheme(SchemeConfig(name="dynamic", rule="eq12", delta=10, m=3), DOOM, np.random.default_rng(0))
+    w = scheme.weights(doom_obs((30, 1), (4, 2)), torch.zeros(2, dtype=torch.long))
+    assert w.flatten().tolist() == pytest.approx([3, 2 / 2, -1, -3, -1, 10 / 5])
+
+
+def test_oprl_weight_net_on_screens_scalarizes_only_rewarding_rows():
+    scheme = make_scheme(SchemeConfig(name="oprl"), DOOM, np.random.default_rng(0))
+    obs = doom_obs((20, 5), (20, 5), (20, 5))
+    rewards = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    r = scheme.scalarize(obs, torch.tensor([0, 3, 4]), rewards)
+    w = scheme.weights(obs, torch.tensor([0, 3, 4]))
+    assert torch.allclose(w.sum(-1), torch.ones(3))
+    assert r.tolist() == pytest.approx([0.0, float(w[1, 0]), float(w[2, 2])])

@@ -122,6 +122,13 @@ def oprl_cli(*args, env=None):
         (["--set", "dqn.batch_sise=3"], "did you mean 'dqn.batch_size'"),
         (["--gamma", "abc"], "Invalid value for '--gamma'"),
         (["--budget", "huge"], "unknown budget 'huge'"),
+        (["--env", "doom", "--scheme", "dynamic", "--rule", "eq10"], "eq10 reads the feature(s) battery"),
+        (["--env", "doom", "--scheme", "dynamic", "--rule", "eq13"], "unknown rule 'eq13'; allowed: eq10, eq11, eq12"),
+        (["--env", "doom", "--set", "learner=dqn"], "dqn needs a flat vector observation"),
+        (["--env", "doom", "--set", "doom.scenario.max_ammo=0"], "max_ammo must be >= 1, got 0"),
+        (["--env", "doom", "--set", "doom.scenario.acid_dmg=1"], "did you mean 'doom.scenario.acid_damage'"),
+        (["--env", "doom", "--set", "env_workers=99"], "env_workers: must be in 0..n_envs (16), got 99"),
+        (["--env", "doom", "--set", "a2c.cnn=resnet"], "unknown cnn 'resnet'; allowed: small, nature"),
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, args, needle):
@@ -176,3 +183,57 @@ def test_runs_lists_finished_runs_from_the_store(store, tmp_path):
     assert row and float(row.group(1)) == pytest.approx(sum(evals) / 2)
     empty = CliRunner().invoke(app, ["runs", "--budget", "paper", "--tracking-uri", store])
     assert empty.exit_code == 1
+
+
+DOOM_SETS = [
+    "total_steps=1200",
+    "n_envs=4",
+    "env_workers=2",
+    "a2c.n_steps=5",
+    "eval_episodes=1",
+    "doom.scenario.episode_steps=150",
+    "scheme.oprl.capacity=4",
+    "scheme.oprl.retain=2",
+    "scheme.oprl.weight_updates=5",
+]
+
+
+def test_doom_train_eval_record_and_table(store, tmp_path):
+    args = ["train", "--env", "doom", "--scheme", "oprl", "--tracking-uri", store, "--experiments", str(EXPERIMENTS)]
+    for item in DOOM_SETS:
+        args += ["--set", item]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    client = MlflowClient(store)
+    (run,) = client.search_runs([client.get_experiment_by_name("oprl-doom").experiment_id])
+    assert run.info.status == "FINISHED" and run.info.run_name == "doom__oprl__M4-K2__s0"
+    assert {"policy.pt", "weight_net.pt", "eval_trace.csv", "config.toml"} <= {
+        a.path for a in client.list_artifacts(run.info.run_id)
+    }
+    assert run.data.params["learner"] == "a2c" and run.data.params["scheme.oprl.capacity"] == "4"
+
+    result = CliRunner().invoke(app, ["eval", run.info.run_id, "--record", "--tracking-uri", store])
+    assert result.exit_code == 0, result.output
+    local = client.download_artifacts(run.info.run_id, "eval/episode.gif", str(tmp_path))
+    from PIL import Image
+
+    gif = Image.open(local)
+    assert gif.n_frames >= 2 and gif.size[0] == 480  # 160 px frames enlarged 3x, counters above
+
+    out = tmp_path / "results"
+    result = CliRunner().invoke(
+        app,
+        ["table", "--env", "doom", "--budget", "quick", "--out", str(out), "--tracking-uri", store,
+         "--experiments", str(EXPERIMENTS)],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    table3 = (out / "doom" / "table3.md").read_text()
+    assert "scripted reference agent" in table3 and "84" in table3  # the paper's OP-RL kills, beside ours
+    assert all((out / "doom" / name).exists() for name in ("fig8a.png", "fig8b.png", "fig10.png", "README.md"))
+
+
+def test_record_refuses_an_env_without_frames(store):
+    assert CliRunner().invoke(app, train_args(store, "--set", "total_steps=300")).exit_code == 0
+    _, (run,) = runs(store)
+    proc = oprl_cli("eval", run.info.run_id, "--record", "--tracking-uri", store)
+    assert proc.returncode == 2 and "cannot render frames" in proc.stderr and "Traceback" not in proc.stderr

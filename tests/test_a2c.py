@@ -1,0 +1,130 @@
+"""A2C (Sec. VI-C.1) through the one trainer: n-step returns, truncation bootstrap, learnability, determinism,
+and the pinned env workers."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import EXPERIMENTS, tiny
+
+from oprl_cli.config import resolve
+from oprl_cli.learners.a2c import n_step_returns
+from oprl_cli.registry import make_env
+from oprl_cli.trainer import build, train
+from oprl_cli.vec_env import ProcVecEnv, StepBatch, SyncVecEnv
+
+
+def tiny_a2c(**overrides):
+    return tiny(**{"learner": "a2c", "n_envs": 8, "a2c.n_steps": 5, "a2c.lstm_hidden": 32, **overrides})
+
+
+def test_n_step_returns_by_hand():
+    rewards = torch.tensor([[1.0], [0.0], [2.0]])
+    dones = torch.tensor([[0.0], [1.0], [0.0]])
+    returns = n_step_returns(rewards, dones, torch.tensor([5.0]), gamma=0.5)
+    # t=2: 2 + 0.5*5 = 4.5; t=1 ends its episode: 0; t=0: 1 + 0.5*0 = 1
+    assert returns[:, 0].tolist() == [1.0, 0.0, 4.5]
+
+
+def test_truncation_bootstraps_from_the_true_final_observation():
+    cfg = tiny_a2c(n_envs=2)
+    info, scheme, learner = build(cfg)
+    venv = SyncVecEnv([lambda: make_env(cfg)] * 2)
+    obs, _ = venv.reset(seed=0)
+    learner.act(obs, 0)
+    final = obs + 1.0
+    step = StepBatch(
+        obs,
+        np.ones((2, 2), np.float32),
+        np.array([False, True]),
+        np.array([True, False]),
+        final,
+        [{}, {}],
+        [None, None],
+    )
+    learner.observe(obs, np.zeros(2, np.int64), step)
+    with torch.no_grad():
+        state = (learner.state[0][:, :1], learner.state[1][:, :1])
+        _, expected, _ = learner.net.step(torch.from_numpy(final[:1]), state, torch.zeros(1))
+    values = learner.storage.truncation_values[0]
+    assert values[0] == pytest.approx(float(expected[0]))  # truncated: V(final obs)
+    assert values[1] == 0.0  # terminated: no bootstrap
+    assert learner.starts.tolist() == [1.0, 1.0]  # both LSTM states restart
+    batch_rewards = learner.storage.rewards[0]
+    assert batch_rewards.tolist() == [[1.0, 1.0], [1.0, 1.0]]  # reward VECTORS are stored
+    venv.close()
+
+
+def test_a2c_learns_the_tiny_game():
+    cfg = tiny_a2c(total_steps=40_000, gamma=0.9, **{"a2c.learning_rate": 2e-3})
+    result = train(cfg)
+    # the DP optimum is 3 deliveries; a uniform random policy makes ~0.3
+    assert result.evaluation.metrics["eval/deliveries"] >= 2
+
+
+def test_a2c_same_seed_same_result():
+    a, b = train(tiny_a2c(seed=3, total_steps=800)), train(tiny_a2c(seed=3, total_steps=800))
+    for va, vb in zip(a.learner.net.state_dict().values(), b.learner.net.state_dict().values(), strict=True):
+        assert torch.equal(va, vb)
+    assert a.evaluation.trace.equals(b.evaluation.trace)
+
+
+def _rollout(venv, seed, steps, n):
+    obs, _ = venv.reset(seed=seed)
+    rng = np.random.default_rng(0)
+    out = [obs]
+    for _ in range(steps):
+        s = venv.step(rng.integers(0, 4 if isinstance(obs, np.ndarray) else 11, size=n))
+        out.append((s.obs, s.rewards, s.terminated, s.truncated, s.final_obs))
+    venv.close()
+    return out
+
+
+def _equal(a, b):
+    if isinstance(a, dict):
+        return all(np.array_equal(a[k], b[k]) for k in a)
+    if isinstance(a, tuple):
+        return all(_equal(x, y) for x, y in zip(a, b, strict=True))
+    return np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("env", ["delivery", "doom"])
+def test_worker_processes_give_the_same_steps_as_one_process(env):
+    if env == "delivery":
+        cfg = tiny(n_envs=5, env_workers=2)
+    else:
+        cfg = resolve("doom", "quick", {"n_envs": 4, "env_workers": 2}, EXPERIMENTS)
+    steps = 60 if env == "delivery" else 150
+    sync = _rollout(SyncVecEnv([lambda: make_env(cfg)] * cfg.n_envs), 7, steps, cfg.n_envs)
+    procs = _rollout(ProcVecEnv(cfg, cfg.n_envs, 2), 7, steps, cfg.n_envs)
+    assert all(_equal(x, y) for x, y in zip(sync, procs, strict=True))
+    ended = sum(int(s[2].sum() + s[3].sum()) for s in sync[1:])
+    assert ended > 0  # autoreset and final_obs were exercised
+
+
+def test_doom_a2c_with_oprl_trains_through_the_same_loop():
+    cfg = resolve(
+        "doom",
+        "quick",
+        {
+            "scheme.name": "oprl",
+            "total_steps": 1600,
+            "n_envs": 4,
+            "env_workers": 2,
+            "a2c.n_steps": 5,
+            "eval_episodes": 1,
+            "scheme.oprl.capacity": 4,
+            "scheme.oprl.retain": 2,
+            "scheme.oprl.weight_updates": 5,
+            "doom.scenario.episode_steps": 100,
+        },
+        EXPERIMENTS,
+    )
+    logged = []
+    result = train(cfg, lambda metrics, step: logged.append(metrics))
+    keys = {k for m in logged for k in m}
+    assert {"train/policy_loss", "train/value_loss", "rollout/kills", "balancer/pair_accuracy", "perf/sps"} <= keys
+    assert result.env_steps == 1600 and result.episodes >= 16  # 100-step episodes
+    trace = result.evaluation.trace
+    assert {"health", "ammo", "w_kills", "w_clips", "w_medkits"} <= set(trace.columns)
+    w = trace[["w_kills", "w_clips", "w_medkits"]].to_numpy()
+    assert np.allclose(w.sum(axis=1), 1.0, atol=1e-5)  # softmax weights (eq. (4))
