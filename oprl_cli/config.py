@@ -99,9 +99,11 @@ class A2CConfig:
 
     learning_rate: float = 7e-4
     """RMSprop step size (SB3's A2C default)."""
-    n_steps: int = 20
+    n_steps: int = 5
     """Vector steps per rollout: the n of the n-step returns and the LSTM's truncated-BPTT length (the paper
-    does not say; 20 ran at 1,687 env steps/s here vs 1,468 for SB3's 5, 16 envs, 2 workers)."""
+    does not say; SB3's default). 20 ran faster (1,687 vs 1,468 env steps/s, 16 envs, 2 workers) but made
+    4x fewer updates per env step, and its value function had not started to fit after 150k-500k steps
+    (explained variance ~0) where n = 5's reached ~0.5."""
     ent_coef: float = 0.01
     """Entropy bonus."""
     vf_coef: float = 0.5
