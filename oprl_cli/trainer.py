@@ -102,6 +102,28 @@ def _balanced_return(scheme: RewardScheme, traj: Trajectory) -> float:
     return float(r.sum())
 
 
+class _Clock:
+    """Where the loop's wall time goes: `lap(phase)` charges the time since the previous lap to `phase`."""
+
+    PHASES = ("act", "env", "store", "episodes", "balance", "update", "log")
+
+    def __init__(self) -> None:
+        self.spent = dict.fromkeys(self.PHASES, 0.0)
+        self.last = time.perf_counter()
+
+    def lap(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.spent[phase] += now - self.last
+        self.last = now
+
+    def shares(self) -> dict[str, float]:
+        """`perf/share_<phase>`: the fraction of the loop's time since the last call, per phase."""
+        total = sum(self.spent.values()) or 1.0
+        out = {f"perf/share_{k}": v / total for k, v in self.spent.items()}
+        self.spent = dict.fromkeys(self.PHASES, 0.0)
+        return out
+
+
 def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None = None) -> TrainResult:
     """Train `cfg.learner` on `cfg.env` under `cfg.scheme` for `cfg.total_steps` env steps."""
     log = log or (lambda metrics, step: None)
@@ -116,15 +138,19 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
     env_steps = episodes = 0
     start = last_log_time = last_progress = time.perf_counter()
     last_log_steps = 0
+    clock = _Clock()
     try:
         while env_steps < cfg.total_steps:
             # 1. act in the envs with the learner's exploring policy
             actions = learner.act(obs, env_steps)
+            clock.lap("act")
             step = venv.step(actions)
+            clock.lap("env")
             learner.observe(obs, actions, step)
             for i, ep in enumerate(running):
                 ep.add(obs_util.index(obs, i), int(actions[i]), step.rewards[i])
             obs = step.obs
+            clock.lap("store")
             before, env_steps = env_steps, env_steps + cfg.n_envs
             if 0 < cfg.fail_at_step <= env_steps:
                 raise RuntimeError(f"fail_at_step={cfg.fail_at_step} reached (a deliberate test failure)")
@@ -140,15 +166,18 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
                 ep_metrics["rollout/ep_len"] = float(traj.length)
                 ep_metrics["rollout/balanced_return"] = _balanced_return(scheme, traj)
                 log(ep_metrics, env_steps)
+            clock.lap("episodes")
 
             # 3. balance: OP-RL's WeightUpdate phase once its buffer holds M trajectories
             if scheme.ready():
                 log(scheme.update(), env_steps)
+            clock.lap("balance")
 
             # 4. learn: the learner's own schedule, on batches scalarised with the current weights
             for _ in range(learner.updates_due(before, env_steps)):
                 for key, value in learner.update(learner.next_batch(), scheme).items():
                     window.setdefault(key, []).append(value)
+            clock.lap("update")
 
             # 5. periodic learner metrics and progress
             now = time.perf_counter()
@@ -157,6 +186,7 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
                 if isinstance(learner, DQN):
                     metrics["rollout/epsilon"] = learner.epsilon(env_steps)
                 metrics["perf/sps"] = (env_steps - last_log_steps) / max(now - last_log_time, 1e-9)
+                metrics.update(clock.shares())
                 log(metrics, env_steps)
                 window.clear()
                 last_log_steps, last_log_time = env_steps, now
@@ -172,6 +202,7 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
                     }
                 )
                 last_progress = now
+            clock.lap("log")
     finally:
         venv.close()
     wall = time.perf_counter() - start
