@@ -114,6 +114,6 @@ def test_oprl_weight_net_on_screens_scalarizes_only_rewarding_rows():
     obs = doom_obs((20, 5), (20, 5), (20, 5))
     rewards = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     r = scheme.scalarize(obs, torch.tensor([0, 3, 4]), rewards)
-    w = scheme.weights(obs, torch.tensor([0, 3, 4]))
+    w = scheme.weights(obs, torch.tensor([0, 3, 4])).detach()
     assert torch.allclose(w.sum(-1), torch.ones(3))
     assert r.tolist() == pytest.approx([0.0, float(w[1, 0]), float(w[2, 2])])
