@@ -130,3 +130,28 @@ def test_a_child_that_raises_is_failed_and_the_others_finish(tmp_path, store):
     # a rerun retries the failed child only
     again = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(1), "test")
     assert {r.grid: r.status for r in again.results} == {"broken": "FAILED", "oprl": "SKIPPED"}
+
+
+def test_the_papers_doom_grid_expands_to_14_settings_times_3_seeds():
+    children = expand("doom", "quick", experiments=EXPERIMENTS)
+    assert len(children) == 42
+    settings = {c.setting for _, c in children}
+    assert {"gamma0.9", "gamma0.95", "gamma0.99", "w0.6-0.2-0.2", "w0.4-0.2-0.4", "M500-K150"} <= settings
+    assert {f"eq11-delta{d}" for d in (5, 8, 10, 12, 20)} <= settings
+    assert {f"eq12-M{m}-delta10" for m in (1, 3, 5)} <= settings
+    assert all(c.learner == "a2c" and c.env_workers == 2 for _, c in children)
+
+
+def test_a_doom_sweep_runs_children_that_start_their_own_env_workers(tmp_path):
+    """Sweep workers are processes; each Doom child starts pinned env worker processes of its own."""
+    data = tomllib.loads(EXPERIMENTS.read_text())
+    data["doom"]["seeds"] = [0]
+    data["doom"]["defaults"].update({"n_envs": 4, "env_workers": 2, "a2c.n_steps": 5, "eval_episodes": 1})
+    data["doom"]["defaults"]["doom.scenario.episode_steps"] = 100
+    data["doom"]["budgets"]["tiny"] = {"total_steps": 800}
+    path = tmp_path / "experiments.toml"
+    path.write_text(tomli_w.dumps(data))
+    tracker = Tracker(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
+    children = [Child(grid, cfg) for grid, cfg in expand("doom", "tiny", only=["main"], experiments=path)][:2]
+    result = run_sweep("baselines", "doom", "tiny", children, tracker, LocalBackend(2), "test")
+    assert [r.status for r in result.results] == ["FINISHED", "FINISHED"], [r.error for r in result.results]
