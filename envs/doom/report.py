@@ -1,6 +1,6 @@
 """Measures the Doom scenario and writes results/doom/: throughput, scripted and random agents, view PNGs.
 
-    python -m envs.doom.report --out results/doom            # ~2 minutes on 2 cores
+    python -m envs.doom.report --out results/doom/scenario            # ~2 minutes on 2 cores
 
 Throughput is the env's own step (engine, frame skip 4, screen downsampling, reward vector) under a random
 policy: one process pinned to a core, and two pinned processes stepping together; median of repeats.
@@ -85,7 +85,7 @@ def agent_episodes(kind: str, episodes: int, seed0: int = 1000) -> pd.DataFrame:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out", type=Path, default=Path("results/doom"))
+    parser.add_argument("--out", type=Path, default=Path("results/doom/scenario"))
     parser.add_argument("--steps", type=int, default=20_000, help="env steps per throughput repeat")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=20)
@@ -114,7 +114,7 @@ def main() -> None:
     lines = [
         "# The Doom scenario (`oprl/DoomDefendLineAcid-v0`), measured",
         "",
-        "Regenerate: `.venv/bin/python -m envs.doom.report --out results/doom` "
+        "Regenerate: `.venv/bin/python -m envs.doom.report --out results/doom/scenario` "
         f"(machine: {platform.machine()}, {len(cores)} cores available, {time.strftime('%Y-%m-%d')}).",
         "",
         "## Random-policy env steps per second (frame skip 4, 84x84 grayscale, reward vector)",
