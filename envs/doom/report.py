@@ -1,4 +1,4 @@
-"""Measures the Doom scenario and writes results/doom/: throughput, scripted and random agents, view PNGs.
+"""Measures the Doom scenario and writes results/doom/scenario/: throughput, scripted and random agents, view PNGs.
 
     python -m envs.doom.report --out results/doom/scenario            # ~2 minutes on 2 cores
 
