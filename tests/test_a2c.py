@@ -123,6 +123,8 @@ def test_doom_a2c_with_oprl_trains_through_the_same_loop():
     result = train(cfg, lambda metrics, step: logged.append(metrics))
     keys = {k for m in logged for k in m}
     assert {"train/policy_loss", "train/value_loss", "rollout/kills", "balancer/pair_accuracy", "perf/sps"} <= keys
+    shares = next(m for m in logged if "perf/share_env" in m)
+    assert sum(v for k, v in shares.items() if k.startswith("perf/share_")) == pytest.approx(1.0)
     assert result.env_steps == 1600 and result.episodes >= 16  # 100-step episodes
     trace = result.evaluation.trace
     assert {"health", "ammo", "w_kills", "w_clips", "w_medkits"} <= set(trace.columns)
