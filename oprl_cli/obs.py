@@ -42,6 +42,3 @@ def to_tensor(obs: Obs) -> Obs:
     """numpy -> torch without copying (uint8 screens stay uint8; the encoder scales them)."""
     return tree_map(torch.as_tensor, obs)
 
-
-def batch_size(obs: Obs) -> int:
-    return len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)

@@ -88,8 +88,8 @@ def _worker(remote, parent_remote, cfg, indices: list[int], cpu: int | None) -> 
         while True:
             command, data = remote.recv()
             if command == "reset":
-                results = [env.reset(seed=data + i) for i, env in zip(indices, venv.envs, strict=True)]
-                remote.send((obs_util.stack([o for o, _ in results]), [i for _, i in results]))
+                # the indices are contiguous: local env j is env indices[0] + j, seeded seed + that index
+                remote.send(venv.reset(seed=data + indices[0]))
             elif command == "step":
                 step = venv.step(data)
                 # the true final observations differ from `obs` only where an episode ended: send those rows
