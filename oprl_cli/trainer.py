@@ -77,13 +77,12 @@ class _Episode:
         self.actions: list[int] = []
         self.rewards: list[np.ndarray] = []
         self.length = 0
-        self.total = np.zeros(reward_dim)
 
-    def add(self, obs: Any, action: int, reward: np.ndarray) -> None:
+    def add(self, batch_obs: Any, i: int, action: int, reward: np.ndarray) -> None:
+        """Step of env `i` of the vector step whose observations are `batch_obs` (sliced only if rewarding)."""
         self.length += 1
-        self.total += reward
         if reward.any():
-            self.obs.append(obs)
+            self.obs.append(obs_util.index(batch_obs, i))
             self.actions.append(action)
             self.rewards.append(reward)
 
@@ -148,7 +147,7 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
             clock.lap("env")
             learner.observe(obs, actions, step)
             for i, ep in enumerate(running):
-                ep.add(obs_util.index(obs, i), int(actions[i]), step.rewards[i])
+                ep.add(obs, i, int(actions[i]), step.rewards[i])
             obs = step.obs
             clock.lap("store")
             before, env_steps = env_steps, env_steps + cfg.n_envs
