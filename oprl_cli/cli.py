@@ -227,7 +227,17 @@ def compare(
     ] = None,
     budget: Annotated[str, typer.Option(help="Budget from experiments.toml: quick or paper.")] = "quick",
     only: Annotated[list[str] | None, typer.Option(help="Run only this grid (repeatable).")] = None,
-    workers: Annotated[int | None, typer.Option(help="Parallel child runs [default: usable cores].")] = None,
+    workers: Annotated[
+        int | None, typer.Option(help="local backend: parallel child runs [default: usable cores].")
+    ] = None,
+    backend: Annotated[str, typer.Option(help="Where children run: local (process pool) or ray.")] = "local",
+    ray_address: Annotated[
+        str | None,
+        typer.Option(
+            envvar="RAY_ADDRESS", help="ray: HOST:PORT of a running cluster's head [default: start a local runtime]."
+        ),
+    ] = None,
+    cpus_per_child: Annotated[float, typer.Option(help="ray: CPUs reserved for each child run.")] = 1.0,
     tracking_uri: TrackingUri = None,
     experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
 ) -> None:
@@ -235,23 +245,35 @@ def compare(
     from rich.live import Live
 
     from oprl_cli.config import expand
-    from oprl_cli.sweep import Child, LocalBackend, run_sweep
+    from oprl_cli.sweep import BACKENDS, Child, LocalBackend, RayBackend, run_sweep
 
     if what not in COMPARISONS:
         raise fail(f"unknown comparison {what!r}; allowed: {', '.join(COMPARISONS)}")
+    if backend not in BACKENDS:
+        raise fail(f"unknown --backend {backend!r}; allowed: {', '.join(BACKENDS)}")
     if workers is not None and workers < 1:
         raise fail(f"--workers {workers}: must be >= 1")
+    if backend == "ray" and workers is not None:
+        raise fail("--workers is for the local backend; with --backend ray set --cpus-per-child")
     try:
         children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments)]
         tracker = _tracker(tracking_uri)
+        runner = (
+            RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
+        )
     except ConfigError as exc:
         raise fail(str(exc)) from None
-    backend = LocalBackend(workers)
     display = SweepDisplay(len(children))
     command = shlex.join(["oprl", *sys.argv[1:]])
-    console.print(f"{len(children)} child runs of {env} ({budget} budget) on {backend.workers} worker(s)", markup=False)
-    with Live(display, console=console, refresh_per_second=4, transient=False):
-        result = run_sweep(what, env, budget, children, tracker, backend, command, display.on_event)
+    where = f"Ray ({runner.info['ray_address']}, {runner.info['ray_nodes']} node(s))" if backend == "ray" else "local"
+    console.print(
+        f"{len(children)} child runs of {env} ({budget} budget) on {runner.workers} worker(s), {where}", markup=False
+    )
+    try:
+        with Live(display, console=console, refresh_per_second=4, transient=False):
+            result = run_sweep(what, env, budget, children, tracker, runner, command, display.on_event)
+    finally:
+        runner.close()
     counts = {s: sum(r.status == s for r in result.results) for s in ("FINISHED", "SKIPPED", "FAILED")}
     console.print(
         f"sweep run {result.parent_run_id}: {counts['FINISHED']} finished, {counts['SKIPPED']} skipped "
@@ -370,4 +392,12 @@ def main() -> None:
         sys.exit(130)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
+    except Exception as exc:  # a store or server failing mid-command: one line, no traceback
+        from oprl_cli.tracking import TRACKING_ERRORS
+
+        if not isinstance(exc, TRACKING_ERRORS):
+            raise
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        err.print(f"error: tracking: {message}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(1)
     sys.exit(code if isinstance(code, int) else 0)

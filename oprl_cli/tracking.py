@@ -16,8 +16,11 @@ import os
 import subprocess
 import tempfile
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlparse
 
 import torch
 
@@ -26,6 +29,7 @@ from oprl_cli.config import ConfigError
 
 os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
 os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")  # its "View run at" lines
 
 from mlflow.entities import Metric, Param, RunTag  # noqa: E402
 from mlflow.exceptions import MlflowException  # noqa: E402
@@ -34,6 +38,9 @@ from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME  # no
 
 logging.getLogger("mlflow").setLevel(logging.WARNING)
 logging.getLogger("alembic").setLevel(logging.WARNING)
+
+TRACKING_ERRORS = (MlflowException,)
+"""What a failing store or server raises (the CLI turns these into one line)."""
 
 _MAX_METRICS_PER_BATCH = 1000
 _MAX_PARAMS_PER_BATCH = 100
@@ -50,6 +57,33 @@ def _local_store_dir(uri: str) -> Path | None:
     if uri.startswith("sqlite:///"):
         return Path(uri.removeprefix("sqlite:///")).parent
     return None
+
+
+def is_remote(uri: str) -> bool:
+    """True for a tracking server (http/https/databricks); False for a store on this machine's disk
+    (sqlite:, file:, or a plain path), which workers on other machines cannot write."""
+    return urlparse(uri).scheme in ("http", "https", "databricks")
+
+
+HEALTH_TIMEOUT_S = 5.0
+
+
+def check_server(uri: str, timeout: float = HEALTH_TIMEOUT_S) -> None:
+    """Fail fast (ConfigError within `timeout` seconds) when an http(s) tracking server does not answer
+    its `/health` endpoint; MLflow's own client would retry with backoff for much longer."""
+    url = uri.rstrip("/") + "/health"
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as resp:
+            body = resp.read(64).decode(errors="replace").strip()
+    except urllib.error.HTTPError as exc:
+        raise ConfigError(
+            f"tracking server {uri}: GET /health answered HTTP {exc.code}; is it an MLflow tracking server?"
+        ) from None
+    except (urllib.error.URLError, OSError) as exc:
+        reason = getattr(exc, "reason", exc)
+        raise ConfigError(f"tracking server {uri} is unreachable ({reason}); start it or fix --tracking-uri") from None
+    if body != "OK":
+        raise ConfigError(f"tracking server {uri}: GET /health answered {body!r}, not an MLflow server's 'OK'")
 
 
 def ui_command(uri: str) -> str:
@@ -79,6 +113,8 @@ class Tracker:
             except OSError as exc:
                 raise ConfigError(f"tracking store {store}: cannot create it ({exc.strerror})") from None
         if store is None:
+            if urlparse(self.uri).scheme in ("http", "https"):
+                check_server(self.uri)
             self.client = MlflowClient(tracking_uri=self.uri)
             return
         # Two processes creating a fresh SQLite store at once race on the schema migration:
@@ -118,12 +154,31 @@ class Tracker:
             self.client.log_batch(handle.run_id, params=items[i : i + _MAX_PARAMS_PER_BATCH])
         return handle
 
-    def search_runs(self, experiment: str) -> list[Any]:
-        """Every run of an experiment (none if it does not exist)."""
+    def search_runs(self, experiment: str, filter_string: str = "") -> list[Any]:
+        """Every run of an experiment matching an MLflow filter (none if the experiment does not exist)."""
         exp = self.client.get_experiment_by_name(experiment)
         if exp is None:
             return []
-        return list(self.client.search_runs([exp.experiment_id], max_results=50_000))
+        out, token = [], None
+        while True:  # servers cap a page (1,000 runs on a tracking server), so follow the page tokens
+            page = self.client.search_runs(
+                [exp.experiment_id], filter_string, max_results=1000, page_token=token
+            )
+            out.extend(page)
+            token = page.token
+            if not token:
+                return out
+
+    def close_orphans(self, experiment: str, parent_run_id: str, reason: str) -> list[str]:
+        """End as FAILED every child of `parent_run_id` still RUNNING (its process is gone); their ids."""
+        orphans = self.search_runs(experiment, f"tags.`{MLFLOW_PARENT_RUN_ID}` = '{parent_run_id}'")
+        ids = []
+        for run in orphans:
+            if run.info.status == "RUNNING":
+                self.client.set_tag(run.info.run_id, "error", reason)
+                self.client.set_terminated(run.info.run_id, status="FAILED")
+                ids.append(run.info.run_id)
+        return ids
 
     def open_run(self, run_id: str) -> tuple[RunHandle, Any]:
         """Reopen an existing run (e.g. for `oprl eval`); unknown ids raise ConfigError."""

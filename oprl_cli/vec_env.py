@@ -105,7 +105,9 @@ def _worker(remote, parent_remote, cfg, indices: list[int], cpu: int | None) -> 
 
 
 class ProcVecEnv:
-    """`n` envs split over `workers` processes, worker w pinned to core w (mod the usable cores).
+    """`n` envs split over `workers` processes, worker w pinned to core w (mod the usable cores) unless
+    OPRL_PIN_ENV_WORKERS=0 (set by sweeps that run several children on one machine: they would all pin
+    to the same first cores).
 
     Same interface and semantics as SyncVecEnv (same-step autoreset, `final_obs`); env i is seeded
     seed + i, whichever worker holds it, so results do not depend on the number of workers.
@@ -114,6 +116,7 @@ class ProcVecEnv:
     def __init__(self, cfg, n_envs: int, workers: int):
         ctx = mp.get_context("spawn")
         cores = sorted(os.sched_getaffinity(0))
+        pin = os.environ.get("OPRL_PIN_ENV_WORKERS", "1") != "0"
         splits = [list(part) for part in np.array_split(np.arange(n_envs), workers)]
         self.num_envs = n_envs
         self.bounds = np.cumsum([0] + [len(s) for s in splits])
@@ -121,7 +124,7 @@ class ProcVecEnv:
         for w, indices in enumerate(splits):
             remote, child = ctx.Pipe()
             proc = ctx.Process(
-                target=_worker, args=(child, remote, cfg, [int(i) for i in indices], cores[w % len(cores)]), daemon=True
+                target=_worker, args=(child, remote, cfg, [int(i) for i in indices], cores[w % len(cores)] if pin else None), daemon=True
             )
             proc.start()
             child.close()

@@ -1,5 +1,8 @@
 """Shared fixtures: tiny configurations of the real components."""
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -38,3 +41,15 @@ def store(tmp_path, monkeypatch):
     """A fresh local SQLite MLflow store; returns its tracking URI."""
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     return f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+
+
+def oprl_cli(*args, env=None, timeout=120):
+    """The real `oprl` entry point in a subprocess (exit code, stdout and stderr as a user sees them)."""
+    return subprocess.run(
+        [sys.executable, "-c", "from oprl_cli.cli import main; main()", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
+        timeout=timeout,
+    )

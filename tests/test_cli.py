@@ -1,14 +1,11 @@
 """The CLI end to end on tiny budgets, asserting what the MLflow store holds afterwards."""
 
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
-from conftest import EXPERIMENTS, ROOT, TINY_GAME
+from conftest import EXPERIMENTS, TINY_GAME, oprl_cli
 from mlflow.tracking import MlflowClient
 from typer.testing import CliRunner
 
@@ -95,17 +92,6 @@ def test_eval_reloads_the_policy_and_logs_to_the_same_run(store):
     history = client.get_metric_history(run.info.run_id, "eval/deliveries")
     assert len(history) == 2 and history[0].value == history[1].value  # deterministic game, same policy
     assert "eval/trace_2ep.csv" in {a.path for a in client.list_artifacts(run.info.run_id, "eval")}
-
-
-def oprl_cli(*args, env=None):
-    return subprocess.run(
-        [sys.executable, "-c", "from oprl_cli.cli import main; main()", *args],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env={**os.environ, **(env or {})},
-        timeout=120,
-    )
 
 
 @pytest.mark.parametrize(
