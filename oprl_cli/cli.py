@@ -258,9 +258,7 @@ def compare(
     try:
         children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments)]
         tracker = _tracker(tracking_uri)
-        runner = (
-            RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
-        )
+        runner = RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     display = SweepDisplay(len(children))

@@ -41,4 +41,3 @@ def index(obs: Obs, idx: Any) -> Obs:
 def to_tensor(obs: Obs) -> Obs:
     """numpy -> torch without copying (uint8 screens stay uint8; the encoder scales them)."""
     return tree_map(torch.as_tensor, obs)
-

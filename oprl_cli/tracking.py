@@ -161,9 +161,7 @@ class Tracker:
             return []
         out, token = [], None
         while True:  # servers cap a page (1,000 runs on a tracking server), so follow the page tokens
-            page = self.client.search_runs(
-                [exp.experiment_id], filter_string, max_results=1000, page_token=token
-            )
+            page = self.client.search_runs([exp.experiment_id], filter_string, max_results=1000, page_token=token)
             out.extend(page)
             token = page.token
             if not token:

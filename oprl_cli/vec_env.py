@@ -124,7 +124,9 @@ class ProcVecEnv:
         for w, indices in enumerate(splits):
             remote, child = ctx.Pipe()
             proc = ctx.Process(
-                target=_worker, args=(child, remote, cfg, [int(i) for i in indices], cores[w % len(cores)] if pin else None), daemon=True
+                target=_worker,
+                args=(child, remote, cfg, [int(i) for i in indices], cores[w % len(cores)] if pin else None),
+                daemon=True,
             )
             proc.start()
             child.close()
