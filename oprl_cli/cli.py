@@ -59,8 +59,10 @@ def _tracker(uri: str | None):
 
 @app.command()
 def train(
-    env: Annotated[str, typer.Option(help="Environment: delivery or doom.")] = "delivery",
-    scheme: Annotated[str, typer.Option(help="Reward scheme: main, fixed, dynamic, oprl.")] = "main",
+    env: Annotated[str | None, typer.Option(help="Environment: delivery or doom [default: delivery].")] = None,
+    scheme: Annotated[
+        str | None, typer.Option(help="Reward scheme: main, fixed, dynamic, oprl [default: main].")
+    ] = None,
     weights: Annotated[
         str | None, typer.Option(help="fixed: one weight per objective, main first, e.g. 0.7,0.3.")
     ] = None,
@@ -71,34 +73,53 @@ def train(
     m: Annotated[float | None, typer.Option("--m", help="dynamic eq12: the kill weight M.")] = None,
     gamma: Annotated[float | None, typer.Option(help="Discount factor in (0, 1].")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
-    budget: Annotated[str, typer.Option(help="Budget from experiments.toml: quick or paper.")] = "quick",
+    budget: Annotated[str | None, typer.Option(help="Budget from experiments.toml [default: quick].")] = None,
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Override any setting: path=value (repeatable).")
+    ] = None,
+    resume: Annotated[
+        str | None,
+        typer.Option(help="Continue this KILLED (or crashed) run from its newest checkpoint, in the same run."),
     ] = None,
     tracking_uri: TrackingUri = None,
     experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
 ) -> None:
-    """Train one tracked run and evaluate its greedy policy."""
+    """Train one tracked run and evaluate its greedy policy (Ctrl-C saves a checkpoint; --resume continues)."""
     try:
-        overrides: dict[str, Any] = {"scheme.name": scheme}
-        if weights is not None:
-            overrides["scheme.weights"] = _parse_weights(weights)
-        for flag, value in (
-            ("scheme.rule", rule),
-            ("scheme.delta", delta),
-            ("scheme.m", m),
-            ("gamma", gamma),
-            ("seed", seed),
-        ):
-            if value is not None:
-                overrides[flag] = value
-        overrides.update(parse_set(item) for item in set_ or [])
-        cfg = resolve(env, budget, overrides, experiments)
-        tracker = _tracker(tracking_uri)
+        tracker = None
+        if resume is not None:
+            given = {
+                "--scheme": scheme, "--weights": weights, "--rule": rule, "--delta": delta, "--m": m,
+                "--gamma": gamma, "--seed": seed, "--budget": budget, "--set": set_, "--experiments": experiments,
+            }  # fmt: skip
+            extra = [flag for flag, value in given.items() if value]
+            if extra:
+                raise ConfigError(f"--resume continues a run with its own settings; drop {', '.join(extra)}")
+            from oprl_cli.runner import resume_config
+
+            tracker = _tracker(tracking_uri)
+            cfg = resume_config(tracker, resume, env)
+        else:
+            overrides: dict[str, Any] = {"scheme.name": scheme or "main"}
+            if weights is not None:
+                overrides["scheme.weights"] = _parse_weights(weights)
+            for flag, value in (
+                ("scheme.rule", rule),
+                ("scheme.delta", delta),
+                ("scheme.m", m),
+                ("gamma", gamma),
+                ("seed", seed),
+            ):
+                if value is not None:
+                    overrides[flag] = value
+            overrides.update(parse_set(item) for item in set_ or [])
+            cfg = resolve(env or "delivery", budget or "quick", overrides, experiments)
+            tracker = _tracker(tracking_uri)
     except ConfigError as exc:
         raise fail(str(exc)) from None
 
     from oprl_cli.runner import execute
+    from oprl_cli.trainer import Diverged, Interrupted
 
     command = shlex.join(["oprl", *sys.argv[1:]])
     columns = (
@@ -115,10 +136,26 @@ def train(
         def progress(p: dict[str, Any]) -> None:
             bar.update(task, completed=p["env_steps"], episodes=p["episodes"], main=p["main"], main_name=p["main_name"])
 
+        def notify(message: str) -> None:
+            bar.console.print(message, markup=False, soft_wrap=True)
+
         try:
-            outcome = execute(cfg, tracker, command, progress=progress)
+            outcome = execute(cfg, tracker, command, progress=progress, resume_run_id=resume, notify=notify)
+        except Interrupted as exc:
+            again = shlex.join(["oprl", "train", "--resume", exc.run_id or "RUN_ID", "--tracking-uri", tracker.uri])
+            raise fail(
+                f"{exc.signame} at env step {exc.env_steps}: checkpoint saved, run {exc.run_id} marked KILLED; "
+                f"resume with: {again}",
+                130,
+            ) from None
         except KeyboardInterrupt:
-            raise fail("interrupted; the run is marked KILLED", 130) from None
+            raise fail(
+                "interrupted; the run is marked KILLED (resume from its last checkpoint with --resume)", 130
+            ) from None
+        except Diverged as exc:
+            raise fail(f"{exc}; the run is marked FAILED, its last good checkpoint kept", 1) from None
+        except ConfigError as exc:
+            raise fail(str(exc)) from None
     _summary(cfg, outcome, tracker.uri)
 
 
@@ -267,15 +304,31 @@ def compare(
     console.print(
         f"{len(children)} child runs of {env} ({budget} budget) on {runner.workers} worker(s), {where}", markup=False
     )
+    import signal
+
+    def terminate(signum, frame):  # `kill DRIVER_PID` stops the sweep like Ctrl-C does
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, terminate)
+    # Ctrl-C / `kill -INT` stop the sweep even when started where SIGINT is ignored (a background job)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with Live(display, console=console, refresh_per_second=4, transient=False):
             result = run_sweep(what, env, budget, children, tracker, runner, command, display.on_event)
+    except KeyboardInterrupt:
+        raise fail(
+            "interrupted: running children saved a checkpoint and are KILLED, the sweep run too; "
+            f"rerun the same command to resume them: {command}",
+            130,
+        ) from None
     finally:
         runner.close()
-    counts = {s: sum(r.status == s for r in result.results) for s in ("FINISHED", "SKIPPED", "FAILED")}
+    counts = {s: sum(r.status == s for r in result.results) for s in ("FINISHED", "SKIPPED", "FAILED", "KILLED")}
+    resumed = sum(r.status == "FINISHED" and r.resumed for r in result.results)
     console.print(
-        f"sweep run {result.parent_run_id}: {counts['FINISHED']} finished, {counts['SKIPPED']} skipped "
-        f"(already finished), {counts['FAILED']} failed in {result.wall_seconds:.0f} s",
+        f"sweep run {result.parent_run_id}: {counts['FINISHED']} finished ({resumed} of them resumed), "
+        f"{counts['SKIPPED']} skipped (already finished or running), {counts['FAILED']} failed, "
+        f"{counts['KILLED']} killed in {result.wall_seconds:.0f} s",
         markup=False,
     )
     for r in result.failed:
@@ -283,7 +336,7 @@ def compare(
     from oprl_cli.tracking import ui_command
 
     console.print(f"browse the runs:  {ui_command(tracker.uri)}", markup=False, soft_wrap=True)
-    if result.failed:
+    if result.failed or counts["KILLED"]:
         raise typer.Exit(1)
 
 
@@ -357,6 +410,10 @@ def table(
     if format not in FORMATS:
         raise fail(f"--format {format!r}: allowed: {', '.join(FORMATS)}")
     try:
+        from oprl_cli.config import check_experiments
+
+        for name in envs:  # the whole experiments file is checked before anything is opened or written
+            check_experiments(name, experiments)
         tracker = _tracker(tracking_uri)
         for name in envs:
             newest = latest_sweep(tracker, name)

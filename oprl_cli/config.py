@@ -28,9 +28,16 @@ from envs.doom.scenario import Scenario
 class ConfigError(ValueError):
     """Bad user input; the CLI prints the message on one line and exits with code 2."""
 
+    def __init__(self, message: str, path: str | None = None):
+        super().__init__(message)
+        self.path = path
+        """The dotted setting the message is about, when it is about one."""
+
 
 HASH_VERSION = 1
 """Part of every config hash (see RunConfig.config_hash)."""
+_OPERATIONAL = ("checkpoint.",)
+"""Settings that change how a run is executed, not what it computes: left out of the config hash."""
 ENV_NAMES = ("delivery", "doom")
 SCHEME_NAMES = ("main", "fixed", "dynamic", "oprl")
 LEARNER_NAMES = ("dqn", "a2c")
@@ -40,7 +47,7 @@ CNNS = ("small", "nature")
 
 def _require(ok: bool, path: str, message: str) -> None:
     if not ok:
-        raise ConfigError(f"{path}: {message}")
+        raise ConfigError(f"{path}: {message}", path)
 
 
 @dataclass(frozen=True)
@@ -123,6 +130,25 @@ class A2CConfig:
         _require(self.max_grad_norm > 0, f"{path}.max_grad_norm", "must be > 0")
         _require(self.cnn in CNNS, f"{path}.cnn", f"unknown cnn {self.cnn!r}; allowed: {', '.join(CNNS)}")
         _require(self.lstm_hidden >= 1, f"{path}.lstm_hidden", f"must be >= 1, got {self.lstm_hidden}")
+
+
+@dataclass(frozen=True)
+class CheckpointConfig:
+    """When a run saves its full training state (oprl_cli/checkpoint.py); operational: not part of the
+    config hash, so changing it neither reruns nor un-skips anything."""
+
+    every_seconds: float = 60.0
+    """Wall-clock seconds between checkpoints (0 = not by time). Metrics reach the store at checkpoints
+    (and at the end), so the store never holds points a resumed run would log again."""
+    every_steps: int = 0
+    """Env steps between checkpoints (0 = not by steps); whichever of the two comes first."""
+    keep: int = 2
+    """Newest checkpoints kept (>= 2, so a corrupt newest one has a fallback)."""
+
+    def validate(self, path: str) -> None:
+        _require(self.every_seconds >= 0, f"{path}.every_seconds", f"must be >= 0, got {self.every_seconds}")
+        _require(self.every_steps >= 0, f"{path}.every_steps", f"must be >= 0, got {self.every_steps}")
+        _require(self.keep >= 2, f"{path}.keep", f"must be >= 2, got {self.keep}")
 
 
 @dataclass(frozen=True)
@@ -295,6 +321,8 @@ class RunConfig:
     """Name of the budget the run was resolved with (informational)."""
     fail_at_step: int = 0
     """Testing aid: raise a RuntimeError once this many env steps are done (0 = never)."""
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    """Checkpoint schedule (operational: excluded from the config hash)."""
 
     def validate(self) -> None:
         _require(self.env in ENV_NAMES, "env", f"unknown env {self.env!r}; allowed: {', '.join(ENV_NAMES)}")
@@ -319,6 +347,7 @@ class RunConfig:
         self.a2c.validate("a2c")
         self.scheme.validate("scheme")
         self.dqn.validate("dqn")
+        self.checkpoint.validate("checkpoint")
 
     @property
     def setting(self) -> str:
@@ -346,7 +375,11 @@ class RunConfig:
         defaults (the budget label excluded), so adding a new setting with a default does not
         change the hashes of existing runs. Bump HASH_VERSION when a default changes meaning."""
         defaults = RunConfig().flat()
-        diff = {k: v for k, v in self.flat().items() if k != "budget" and v != defaults.get(k)}
+        diff = {
+            k: v
+            for k, v in self.flat().items()
+            if k != "budget" and not k.startswith(_OPERATIONAL) and v != defaults.get(k)
+        }
         diff["__version__"] = HASH_VERSION
         return hashlib.sha256(json.dumps(diff, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -586,11 +619,24 @@ def _resolve(exp: EnvExperiments, budget: str, layers: list[tuple[dict[str, Any]
         build(RunConfig, nested, source=source)  # type-check each layer against its own source
         data = merge(data, nested)
     cfg = build(RunConfig, data)
-    cfg.validate()
+    try:
+        cfg.validate()
+    except ConfigError as exc:
+        # name the file and table that set the bad value (the last layer that sets it wins)
+        setters = [source for layer, source in base + layers if exc.path and _sets(layer, exc.path)]
+        if setters and setters[-1]:
+            raise ConfigError(setters[-1] + str(exc), exc.path) from None
+        raise
     from oprl_cli.registry import check_config  # imports gymnasium and the envs
 
     check_config(cfg)
     return cfg
+
+
+def _sets(layer: dict[str, Any], path: str) -> bool:
+    """Does this layer (flat dotted keys or nested tables) set `path` or something inside it?"""
+    keys = flatten(nest(layer))
+    return any(k == path or k.startswith(path + ".") or path.startswith(k + ".") for k in keys)
 
 
 def resolve(env: str, budget: str, overrides: dict[str, Any], experiments: Path | None = None) -> RunConfig:
@@ -634,6 +680,12 @@ def expand(
                     text = str(exc)
                     raise ConfigError(text if text.startswith(str(exp.source)) else source + text) from None
     return children
+
+
+def check_experiments(env: str, experiments: Path | None = None) -> None:
+    """Validate every grid of `env` under every budget (what `oprl table` may read), raising ConfigError."""
+    for budget in _env_experiments(env, experiments).budgets:
+        expand(env, budget, experiments=experiments)
 
 
 def from_toml(text: str) -> RunConfig:

@@ -75,6 +75,13 @@ def check_config(cfg: RunConfig) -> EnvInfo:
         env = make_env(cfg)
     except ValueError as exc:
         raise ConfigError(f"{ENV_SPECS[cfg.env].settings_field}: {exc}") from None
+    except ImportError as exc:  # e.g. ViZDoom not installed (or its shared library not loadable)
+        raise ConfigError(
+            f"env {cfg.env!r} cannot be imported ({exc}); install the project's dependencies: pip install -e ."
+        ) from None
+    except Exception as exc:  # the engine failed to start (ViZDoom raises its own exception types)
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ConfigError(f"env {cfg.env!r} failed to start: {type(exc).__name__}: {message}") from None
     info = env_info(env)
     env.close()
     if cfg.scheme.name == "fixed":

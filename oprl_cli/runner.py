@@ -6,14 +6,20 @@ the store however it was started.
 
 from __future__ import annotations
 
+import os
+import socket
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+from oprl_cli import checkpoint
 from oprl_cli.balance import has_network
-from oprl_cli.config import ConfigError, RunConfig, from_toml
+from oprl_cli.config import CheckpointConfig, ConfigError, RunConfig, from_toml
 from oprl_cli.registry import make_env
-from oprl_cli.tracking import RunHandle, Tracker
-from oprl_cli.trainer import EvalResult, ProgressFn, build, evaluate, train
+from oprl_cli.tracking import PARENT_TAG, PROCESS_DIED, RunHandle, Tracker
+from oprl_cli.trainer import EvalResult, Interrupted, ProgressFn, build, evaluate, train
 
 
 def experiment_name(env: str) -> str:
@@ -36,27 +42,149 @@ def _log_evaluation(handle: RunHandle, evaluation: EvalResult, step: int, trace_
     handle.flush()
 
 
+def process_identity() -> dict[str, str]:
+    """Tags that tell whether the process running a run is still alive: host, pid, pid start time."""
+    return {"host": socket.gethostname(), "pid": str(os.getpid()), "pid_start": _start_time(os.getpid())}
+
+
+def _start_time(pid: int) -> str:
+    try:  # field 22 of /proc/<pid>/stat: start time in clock ticks since boot (tells a reused pid apart)
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return ""
+
+
+def stale(run: Any, now: float | None = None) -> bool:
+    """True for a RUNNING run whose process is gone: on this host by its pid (and start time); on another
+    host when its last heartbeat (set at every checkpoint) is older than STALE_AFTER_S."""
+    tags = run.data.tags
+    if tags.get("host") == socket.gethostname() and tags.get("pid", "").isdigit():
+        return _start_time(int(tags["pid"])) != tags.get("pid_start")
+    beat = float(tags.get("heartbeat", run.info.start_time / 1000))
+    return (now or time.time()) - beat > STALE_AFTER_S
+
+
+STALE_AFTER_S = 900.0
+"""A RUNNING run on another host with no checkpoint for this long is taken as dead."""
+
+
+class RunCheckpointer:
+    """The trainer's checkpoints for one run: file first, then the run's metrics up to that step, then a
+    heartbeat tag (so the store never runs ahead of the newest checkpoint)."""
+
+    def __init__(self, cfg: CheckpointConfig, directory: Path, handle: RunHandle):
+        self.cfg, self.directory, self.handle = cfg, directory, handle
+        self.last_time, self.last_steps = time.monotonic(), 0
+        self.saved = 0
+
+    def due(self, env_steps: int) -> bool:
+        by_time = self.cfg.every_seconds > 0 and time.monotonic() - self.last_time >= self.cfg.every_seconds
+        by_steps = self.cfg.every_steps > 0 and env_steps - self.last_steps >= self.cfg.every_steps
+        return by_time or by_steps
+
+    def save(self, state: dict[str, Any], env_steps: int) -> None:
+        state["pending_metrics"] = self.handle.pending()
+        checkpoint.save(self.directory, env_steps, state, self.cfg.keep)
+        self.handle.flush()
+        self.handle.set_tags({"heartbeat": f"{time.time():.0f}", "checkpoint_step": str(env_steps)})
+        self.last_time, self.last_steps = time.monotonic(), env_steps
+        self.saved += 1
+
+
+def resumable(run: Any) -> bool:
+    """A run that `--resume` (and a sweep rerun) continues: KILLED, closed because its process died, or
+    RUNNING with its process gone."""
+    status = run.info.status
+    return (
+        status == "KILLED"
+        or (status == "FAILED" and run.data.tags.get(PROCESS_DIED) == "true")
+        or (status == "RUNNING" and stale(run))
+    )
+
+
+def resume_config(tracker: Tracker, run_id: str, env: str | None = None) -> RunConfig:
+    """The settings of a run that can be resumed; ConfigError naming why not otherwise."""
+    _, run = tracker.open_run(run_id)
+    run_env = run.data.tags.get("env")
+    if env is not None and run_env and run_env != env:
+        raise ConfigError(f"--resume {run_id}: that is a {run_env} run, not {env}; drop --env or pick a {env} run")
+    status = run.info.status
+    if status == "FINISHED":
+        raise ConfigError(f"--resume {run_id}: the run is FINISHED; nothing to resume")
+    if status == "RUNNING" and not stale(run):
+        where = f"pid {run.data.tags.get('pid', '?')} on {run.data.tags.get('host', '?')}"
+        raise ConfigError(f"--resume {run_id}: the run is still RUNNING ({where}); stop it first")
+    try:
+        cfg = from_toml(tracker.download_text(run_id, "config.toml"))
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(f"--resume {run_id}: the run has no readable config.toml ({type(exc).__name__})") from None
+    return cfg
+
+
 def execute(
     cfg: RunConfig,
     tracker: Tracker,
     command: str,
     parent_run_id: str | None = None,
     progress: ProgressFn | None = None,
+    resume_run_id: str | None = None,
+    notify: Callable[[str], None] | None = None,
 ) -> RunOutcome:
-    """Train `cfg` as one MLflow run; the run ends FINISHED, FAILED (error tagged) or KILLED."""
-    tags = {
-        "env": cfg.env,
-        "scheme": cfg.scheme.name,
-        "setting": cfg.setting,
-        "seed": str(cfg.seed),
-        "budget": cfg.budget,
-        "config_hash": cfg.config_hash,
-    }
-    handle = tracker.start_run(experiment_name(cfg.env), cfg.run_name, tags, cfg.flat(), parent_run_id)
+    """Train `cfg` as one MLflow run; the run ends FINISHED, FAILED (error tagged) or KILLED (checkpoint
+    saved). With `resume_run_id`, continue that run from its newest readable checkpoint (or from the start
+    when it had none), in the same MLflow run."""
+    notify = notify or (lambda message: None)
+    loaded = None
+    if resume_run_id:
+        _, run = tracker.open_run(resume_run_id)
+        directory = Path(run.data.tags.get("checkpoint_dir") or tracker.checkpoint_dir(resume_run_id))
+        loaded = checkpoint.load_latest(directory)  # raises before the run is touched if all are corrupt
+        for line in loaded.skipped if loaded else []:
+            notify(f"checkpoint {line}; using an older one")
+        handle = tracker.reopen_run(resume_run_id)
+        resumed_at = loaded.state["env_steps"] if loaded else 0
+        handle.set_tags(
+            {
+                **process_identity(),
+                "resumed": run.data.tags.get("resumed", "") + f"{resumed_at};",
+                PROCESS_DIED: "",
+                "error": "",
+                **({PARENT_TAG: parent_run_id} if parent_run_id else {}),  # now a child of the sweep resuming it
+            }
+        )
+        if loaded and loaded.state["pending_metrics"]:
+            _relog_if_missing(tracker, handle, loaded.state["pending_metrics"])
+        flushed = int(run.data.tags.get("checkpoint_step") or 0)
+        if flushed > resumed_at:  # resuming from an older checkpoint: the store already has points up to here
+            handle.skip_through = flushed
+            notify(f"metrics up to env step {flushed} are in the store already; not logged again")
+        notify(
+            f"resuming run {resume_run_id} at env step {resumed_at}"
+            + (f" from {loaded.path}" if loaded else " (no checkpoint: from the start)")
+        )
+    else:
+        tags = {
+            "env": cfg.env,
+            "scheme": cfg.scheme.name,
+            "setting": cfg.setting,
+            "seed": str(cfg.seed),
+            "budget": cfg.budget,
+            "config_hash": cfg.config_hash,
+            **process_identity(),
+        }
+        handle = tracker.start_run(
+            experiment_name(cfg.env), cfg.run_name, tags, cfg.flat(), parent_run_id, flush_every=None
+        )
+        directory = tracker.checkpoint_dir(handle.run_id)
+        handle.set_tags({"checkpoint_dir": str(directory)})
+    checkpointer = RunCheckpointer(cfg.checkpoint, directory, handle)
     try:
-        handle.log_text(cfg.to_toml(), "config.toml")
-        handle.log_text(command + "\n", "command.txt")
-        result = train(cfg, handle.log_metrics, progress)
+        if not resume_run_id:
+            handle.log_text(cfg.to_toml(), "config.toml")
+            handle.log_text(command + "\n", "command.txt")
+        result = train(cfg, handle.log_metrics, progress, checkpointer, loaded.state if loaded else None)
         handle.log_torch(result.learner.policy_state(), "policy.pt")
         if has_network(result.scheme):
             handle.log_torch(result.scheme.net.state_dict(), "weight_net.pt")
@@ -67,16 +195,30 @@ def execute(
         )
         handle.set_tags({"env_steps": str(result.env_steps)})
         handle.finish("FINISHED")
-    except KeyboardInterrupt:
+        checkpoint.remove(directory)  # a finished run keeps policy.pt and weight_net.pt; checkpoints can be big
+    except KeyboardInterrupt as exc:
+        if isinstance(exc, Interrupted):
+            exc.run_id = handle.run_id  # the loop saved a checkpoint and flushed just before
+        else:
+            handle.drop_pending()  # stopped at an arbitrary point: keep the store at the last checkpoint
         handle.finish("KILLED")
         raise
     except BaseException as exc:
+        # points after the newest checkpoint are not sent: a resume would log them again
+        handle.drop_pending()
         handle.set_tags({"error": f"{type(exc).__name__}: {exc}"})
         handle.finish("FAILED")
         raise
     return RunOutcome(
         handle.run_id, cfg.run_name, result.env_steps, result.episodes, result.wall_seconds, result.evaluation
     )
+
+
+def _relog_if_missing(tracker: Tracker, handle: RunHandle, points: list[tuple[str, float, int, int]]) -> None:
+    """The checkpoint's unsent points, unless the flush after it had reached the store before the crash."""
+    key, value, _, step = points[-1]
+    if (step, value) not in tracker.metric_history(handle.run_id, key):
+        handle.relog(points)
 
 
 def evaluate_run(

@@ -13,18 +13,17 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
 import os
-import queue as queue_mod
+import signal
 import socket
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from oprl_cli.config import ConfigError, RunConfig, from_toml
-from oprl_cli.runner import execute, experiment_name
+from oprl_cli.runner import execute, experiment_name, resumable
 from oprl_cli.tracking import Tracker, is_remote
 
 Event = dict[str, Any]
@@ -42,10 +41,13 @@ class ChildResult:
     run_name: str
     grid: str
     status: str
-    """FINISHED, FAILED or SKIPPED (an earlier FINISHED run has the same config hash)."""
+    """FINISHED, FAILED, KILLED (interrupted; checkpoint saved) or SKIPPED (an earlier FINISHED run has the
+    same config hash, or one is RUNNING in a live process)."""
     run_id: str | None = None
     error: str | None = None
     wall_seconds: float = 0.0
+    resumed: bool = False
+    """Continued from an earlier run's checkpoint (same MLflow run)."""
 
 
 def usable_cores() -> int:
@@ -69,10 +71,16 @@ def run_child(payload: dict[str, Any], events: Any) -> ChildResult:
             events.put({"run": name, "kind": "progress", **p})
             last[0] = now
 
-    tracker = Tracker(payload["tracking_uri"])
     start = time.perf_counter()
     try:
-        outcome = execute(cfg, tracker, payload["command"], payload["parent_run_id"], progress)
+        tracker = Tracker(payload["tracking_uri"])
+        outcome = execute(
+            cfg, tracker, payload["command"], payload["parent_run_id"], progress, payload.get("resume_run_id")
+        )
+    except KeyboardInterrupt as exc:  # SIGINT/SIGTERM: execute saved a checkpoint and ended the run KILLED
+        return ChildResult(
+            name, payload["grid"], "KILLED", getattr(exc, "run_id", None), str(exc), time.perf_counter() - start
+        )
     except Exception as exc:  # recorded FAILED with its error by execute; the sweep goes on
         return ChildResult(
             name,
@@ -87,6 +95,7 @@ def run_child(payload: dict[str, Any], events: Any) -> ChildResult:
         "FINISHED",
         outcome.run_id,
         wall_seconds=outcome.wall_seconds,
+        resumed=payload.get("resume_run_id") is not None,
     )
 
 
@@ -102,14 +111,56 @@ class Backend(Protocol):
     def close(self) -> None: ...
 
 
-def _init_worker() -> None:
+class _Pipe:
+    """`events.put` over a child's own connection: a child killed mid-send cannot block the others
+    (a shared queue's lock could stay taken)."""
+
+    def __init__(self, conn: Any):
+        self.conn = conn
+
+    def put(self, event: Event) -> None:
+        self.conn.send(event)
+
+
+def _slot_process(conn: Any) -> None:
+    """A worker process of the local backend: runs the children it is sent, one at a time, until told to stop.
+    Its events and results go over its own pipe, so a worker killed mid-send blocks no one else."""
     import torch
 
     torch.set_num_threads(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # between children; the trainer installs its own handlers
+    events = _Pipe(conn)
+    while True:
+        try:
+            payload = conn.recv()
+        except (EOFError, OSError):
+            return
+        if payload is None:
+            return
+        try:
+            result = run_child(payload, events)
+        except KeyboardInterrupt:  # interrupted before its run existed
+            result = ChildResult(from_toml(payload["config"]).run_name, payload["grid"], "KILLED", error="interrupted")
+        events.put({"kind": "result", "result": result})
+
+
+@dataclass
+class _Slot:
+    proc: Any
+    conn: Any
+    payload: dict[str, Any] | None = None
 
 
 class LocalBackend:
-    """A process pool on this machine (spawn start method, one torch thread per worker)."""
+    """Children on this machine in `workers` spawned worker processes (one torch thread each), each with a
+    pipe of its own: a worker that dies (kill -9, out of memory) fails only the child it was running, a new
+    worker takes its place, and the other children go on.
+
+    Interrupted (Ctrl-C, or SIGTERM to the driver), it starts no more children, asks the running ones to
+    stop (SIGTERM: each saves a checkpoint and ends its run KILLED), waits for them, then re-raises."""
+
+    STOP_GRACE_S = 120.0
+    """How long stopping children get to checkpoint before they are killed."""
 
     def __init__(self, workers: int | None = None):
         self.workers = workers or usable_cores()
@@ -121,22 +172,99 @@ class LocalBackend:
     def run(self, payloads: list[dict[str, Any]], on_event: Callable[[Event], None]) -> Iterator[ChildResult]:
         ctx = mp.get_context("spawn")
         os.environ.setdefault("OMP_NUM_THREADS", "1")
-        with ctx.Manager() as manager:
-            events = manager.Queue()
-            with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker) as pool:
-                pin = self.workers == 1  # one child at a time owns the machine's cores
-                pending = {pool.submit(run_child, {**p, "pin": pin}, events): p for p in payloads}
-                while pending:
-                    done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                    _drain(events, on_event)
-                    for future in done:
-                        payload = pending.pop(future)
-                        try:
-                            yield future.result()
-                        except BrokenProcessPool as exc:  # a worker process died (e.g. killed)
-                            cfg = from_toml(payload["config"])
-                            yield ChildResult(cfg.run_name, payload["grid"], "FAILED", error=f"worker died: {exc}")
-                _drain(events, on_event)
+        pin = self.workers == 1  # one child at a time owns the machine's cores
+        queue = [{**p, "pin": pin} for p in payloads]
+        slots: list[_Slot] = []
+        try:
+            yield from self._loop(ctx, queue, slots, on_event)
+        finally:  # normal end, or closed early because the consumer raised
+            self._stop(slots)
+
+    def _start(self, ctx: Any) -> _Slot:
+        parent_conn, child_conn = ctx.Pipe()
+        proc = ctx.Process(target=_slot_process, args=(child_conn,), daemon=False)
+        proc.start()
+        child_conn.close()
+        return _Slot(proc, parent_conn)
+
+    @staticmethod
+    def _assign(slot: _Slot, queue: list[dict[str, Any]]) -> bool:
+        payload = queue.pop(0)
+        try:
+            slot.conn.send(payload)
+        except (BrokenPipeError, OSError):
+            queue.insert(0, payload)
+            slot.proc.join(5)
+            return False
+        slot.payload = payload
+        return True
+
+    def _stop(self, slots: list[_Slot]) -> None:
+        for slot in slots:
+            if slot.payload is not None and slot.proc.is_alive():
+                os.kill(slot.proc.pid, signal.SIGTERM)
+            else:
+                try:
+                    slot.conn.send(None)
+                except (BrokenPipeError, OSError):
+                    pass
+        for slot in slots:
+            slot.proc.join(self.STOP_GRACE_S)
+            if slot.proc.is_alive():
+                slot.proc.kill()
+                slot.proc.join()
+            slot.conn.close()
+        slots.clear()
+
+    def _loop(self, ctx: Any, queue: list[dict[str, Any]], slots: list[_Slot], on_event) -> Iterator[ChildResult]:
+        interrupted = False
+        deadline = float("inf")
+        while (queue and not interrupted) or any(s.payload is not None for s in slots):
+            try:
+                for slot in list(slots):
+                    if slot.payload is None and queue and not interrupted and not self._assign(slot, queue):
+                        slots.remove(slot)  # an idle worker that died: its payload went back to the queue
+                while queue and not interrupted and len(slots) < self.workers:
+                    slot = self._start(ctx)
+                    slots.append(slot)
+                    if not self._assign(slot, queue):  # a worker that dies at once: fail the child, not loop
+                        slots.remove(slot)
+                        yield self._died(queue.pop(0), slot.proc.exitcode)
+                busy = {s.conn: s for s in slots if s.payload is not None}
+                for conn in mp_connection.wait(list(busy), timeout=0.2):
+                    slot = busy[conn]
+                    try:
+                        while conn.poll():
+                            message = conn.recv()
+                            if message.get("kind") == "result":
+                                slot.payload = None
+                                yield message["result"]
+                                break
+                            on_event(message)
+                    except Exception:  # EOF: the worker died (its pipe closed, or a message was cut off)
+                        slot.proc.join()
+                        slots.remove(slot)
+                        conn.close()
+                        yield self._died(slot.payload, slot.proc.exitcode)
+                if interrupted and time.monotonic() > deadline:
+                    for slot in slots:
+                        slot.proc.kill()
+            except KeyboardInterrupt:
+                if interrupted:
+                    continue  # already stopping: wait for the children's checkpoints
+                interrupted, deadline = True, time.monotonic() + self.STOP_GRACE_S
+                queue.clear()
+                for slot in slots:
+                    if slot.payload is not None and slot.proc.is_alive():
+                        os.kill(slot.proc.pid, signal.SIGTERM)
+        if interrupted:
+            raise KeyboardInterrupt
+
+    @staticmethod
+    def _died(payload: dict[str, Any], exitcode: int | None) -> ChildResult:
+        name = from_toml(payload["config"]).run_name
+        how = f"killed by signal {-exitcode}" if exitcode and exitcode < 0 else f"exit code {exitcode}"
+        return ChildResult(name, payload["grid"], "FAILED", error=f"child process died ({how}) before reporting")
 
 
 RAY_INSTALL_HINT = "--backend ray needs Ray, an optional extra: pip install -e '.[ray]' (or pip install 'ray>=2.9')"
@@ -165,12 +293,25 @@ def _is_this_machine(host: str) -> bool:
     return ip in mine
 
 
-def _ray_child(payload: dict[str, Any], events: Any) -> ChildResult:
+class _RayEvents:
+    """Fire-and-forget sends to the driver's queue actor. `ray.util.queue.Queue.put` waits in `ray.get`,
+    and a task blocked in `ray.get` lends its CPU back to Ray's scheduler, which then starts another child
+    on it: measured here, ~2.9 children ran at once on 2 CPUs, each slower (1,792 s of child time in a
+    626 s sweep vs 1,213 s in the local pool's 630 s)."""
+
+    def __init__(self, actor: Any):
+        self.actor = actor
+
+    def put(self, event: Event) -> None:
+        self.actor.put_nowait.remote(event)
+
+
+def _ray_child(payload: dict[str, Any], actor: Any) -> ChildResult:
     """A Ray task: one child run, with as many torch threads as CPUs reserved for it."""
     import torch
 
     torch.set_num_threads(max(1, int(payload.get("cpus", 1))))
-    return run_child(payload, events)
+    return run_child(payload, _RayEvents(actor))
 
 
 class RayBackend:
@@ -237,7 +378,7 @@ class RayBackend:
 
         events = Queue(actor_options={"num_cpus": 0})
         task = ray.remote(num_cpus=self.cpus_per_child, max_retries=0)(_ray_child)
-        pending = {task.remote({**p, "cpus": self.cpus_per_child}, events): p for p in payloads}
+        pending = {task.remote({**p, "cpus": self.cpus_per_child}, events.actor): p for p in payloads}
         try:
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.2)
@@ -270,24 +411,37 @@ def _drain_ray(events: Any, on_event: Callable[[Event], None]) -> None:
             on_event(event)
 
 
-def _drain(events: Any, on_event: Callable[[Event], None]) -> None:
-    while True:
-        try:
-            on_event(events.get_nowait())
-        except queue_mod.Empty:
-            return
-
-
 BACKENDS = ("local", "ray")
 
 
 def finished_hashes(tracker: Tracker, env: str) -> dict[str, str]:
     """config_hash -> run id of every FINISHED run of the env's experiment."""
-    out = {}
+    return {h: run_id for h, (what, run_id) in child_states(tracker, env).items() if what == "finished"}
+
+
+def child_states(tracker: Tracker, env: str) -> dict[str, tuple[str, str]]:
+    """config_hash -> (what a sweep does with it, run id), from the runs already in the store:
+    "finished" (skip it), "running" (its process is alive: skip it, never start a duplicate),
+    "resume" (KILLED, or its process died: continue that run from its checkpoint). Hashes whose newest run
+    FAILED with an error are absent: they get a new run."""
+    newest: dict[str, Any] = {}
+    finished: dict[str, str] = {}
     for run in tracker.search_runs(experiment_name(env)):
         h = run.data.tags.get("config_hash")
-        if run.info.status == "FINISHED" and h:
-            out[h] = run.info.run_id
+        if not h:
+            continue
+        if run.info.status == "FINISHED":
+            finished[h] = run.info.run_id
+        elif h not in newest or run.info.start_time > newest[h].info.start_time:
+            newest[h] = run
+    out = {h: ("finished", run_id) for h, run_id in finished.items()}
+    for h, run in newest.items():
+        if h in out:
+            continue
+        if resumable(run):
+            out[h] = ("resume", run.info.run_id)
+        elif run.info.status == "RUNNING":
+            out[h] = ("running", run.info.run_id)
     return out
 
 
@@ -314,7 +468,7 @@ def run_sweep(
 ) -> SweepResult:
     """Run (or complete) a sweep: parent run first, FINISHED children skipped, the rest in the backend."""
     start = time.perf_counter()
-    done = finished_hashes(tracker, env)
+    states = child_states(tracker, env)
     parent = tracker.start_run(
         experiment_name(env),
         f"{env}__sweep__{name}__{budget}",
@@ -335,9 +489,10 @@ def run_sweep(
     results: list[ChildResult] = []
     payloads = []
     for child in children:
-        h = child.cfg.config_hash
-        if h in done:
-            results.append(ChildResult(child.cfg.run_name, child.grid, "SKIPPED", done[h]))
+        what, run_id = states.get(child.cfg.config_hash, ("new", None))
+        if what in ("finished", "running"):
+            note = None if what == "finished" else "RUNNING in another live process; not started twice"
+            results.append(ChildResult(child.cfg.run_name, child.grid, "SKIPPED", run_id, note))
             on_event({"run": child.cfg.run_name, "kind": "skipped"})
             continue
         payloads.append(
@@ -347,17 +502,21 @@ def run_sweep(
                 "parent_run_id": parent.run_id,
                 "tracking_uri": tracker.uri,
                 "command": command,
+                "resume_run_id": run_id if what == "resume" else None,
             }
         )
+    resumed = sum(p["resume_run_id"] is not None for p in payloads)
+    parent.set_tags({"resumed_children": str(resumed)})
     try:
         for result in backend.run(payloads, on_event):
             results.append(result)
             on_event({"run": result.run_name, "kind": "end", "status": result.status})
     except KeyboardInterrupt:
+        _close_orphans(tracker, env, parent.run_id)
+        _log_children(parent, results)
         parent.finish("KILLED")
         raise
-    # a child whose process died (killed, out of memory) cannot end its own run: close it here
-    tracker.close_orphans(experiment_name(env), parent.run_id, "its process ended before the run did")
+    _close_orphans(tracker, env, parent.run_id)
     order = {c.cfg.run_name: i for i, c in enumerate(children)}
     results.sort(key=lambda r: order.get(r.run_name, 0))
     _log_children(parent, results)
@@ -367,6 +526,12 @@ def run_sweep(
     )
     parent.finish("FAILED" if any(r.status == "FAILED" for r in results) else "FINISHED")
     return SweepResult(parent.run_id, results, wall)
+
+
+def _close_orphans(tracker: Tracker, env: str, parent_run_id: str) -> None:
+    """A child whose process died (killed, out of memory) cannot end its own run: end it FAILED here,
+    tagged so that a rerun resumes it from its checkpoint."""
+    tracker.close_orphans(experiment_name(env), parent_run_id, "its process ended before the run did")
 
 
 def _log_children(parent: Any, results: list[ChildResult]) -> None:

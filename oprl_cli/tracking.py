@@ -39,6 +39,10 @@ from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME  # no
 logging.getLogger("mlflow").setLevel(logging.WARNING)
 logging.getLogger("alembic").setLevel(logging.WARNING)
 
+PARENT_TAG = MLFLOW_PARENT_RUN_ID
+PROCESS_DIED = "oprl.process_died"
+"""Tag of a run ended by someone else because its process was gone: a sweep rerun resumes it."""
+
 TRACKING_ERRORS = (MlflowException,)
 """What a failing store or server raises (the CLI turns these into one line)."""
 
@@ -143,12 +147,13 @@ class Tracker:
         tags: dict[str, str],
         params: dict[str, Any],
         parent_run_id: str | None = None,
+        flush_every: float | None = 5.0,
     ) -> RunHandle:
         all_tags = {MLFLOW_RUN_NAME: run_name, "git_commit": git_commit(), "oprl_version": __version__, **tags}
         if parent_run_id:
             all_tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
         run = self.client.create_run(self.experiment_id(experiment), tags=all_tags, run_name=run_name)
-        handle = RunHandle(self.client, run.info.run_id)
+        handle = RunHandle(self.client, run.info.run_id, flush_every)
         items = [Param(k, str(v)[:6000]) for k, v in params.items()]
         for i in range(0, len(items), _MAX_PARAMS_PER_BATCH):
             self.client.log_batch(handle.run_id, params=items[i : i + _MAX_PARAMS_PER_BATCH])
@@ -173,10 +178,26 @@ class Tracker:
         ids = []
         for run in orphans:
             if run.info.status == "RUNNING":
-                self.client.set_tag(run.info.run_id, "error", reason)
-                self.client.set_terminated(run.info.run_id, status="FAILED")
+                self.end_run(run.info.run_id, "FAILED", {"error": reason, PROCESS_DIED: "true"})
                 ids.append(run.info.run_id)
         return ids
+
+    def checkpoint_dir(self, run_id: str) -> Path:
+        """Where a run of this store keeps its checkpoints: beside a local store, else OPRL_CHECKPOINTS."""
+        from oprl_cli.checkpoint import default_root
+
+        store = _local_store_dir(self.uri)
+        return (store / "checkpoints" if store else default_root()) / run_id
+
+    def reopen_run(self, run_id: str) -> RunHandle:
+        """Mark an existing run RUNNING again (a resume) and return a training handle for it."""
+        self.client.update_run(run_id, status="RUNNING")
+        return RunHandle(self.client, run_id, flush_every=None)
+
+    def end_run(self, run_id: str, status: str, tags: dict[str, str]) -> None:
+        """End another process's run (e.g. one whose process died) with a status and tags."""
+        self.client.log_batch(run_id, tags=[RunTag(k, str(v)[:5000]) for k, v in tags.items()])
+        self.client.set_terminated(run_id, status=status)
 
     def open_run(self, run_id: str) -> tuple[RunHandle, Any]:
         """Reopen an existing run (e.g. for `oprl eval`); unknown ids raise ConfigError."""
@@ -200,18 +221,41 @@ class Tracker:
 
 
 class RunHandle:
-    """Buffered metric logging and artifacts for one run."""
+    """Buffered metric logging and artifacts for one run.
 
-    def __init__(self, client: MlflowClient, run_id: str, flush_every: float = 5.0):
+    With `flush_every=None` (training runs) metrics are sent only by explicit `flush()` calls, which the
+    runner makes right after each checkpoint, and at the end: the store then never holds points past the
+    latest checkpoint, so a resumed run does not log any step twice."""
+
+    def __init__(self, client: MlflowClient, run_id: str, flush_every: float | None = 5.0):
         self.client, self.run_id, self.flush_every = client, run_id, flush_every
         self._pending: list[Metric] = []
         self._last_flush = time.monotonic()
+        self.skip_through = -1
+        """Drop points at steps <= this: they are in the store already (a resume from an older checkpoint
+        than the newest flushed one, e.g. after a corrupt newest checkpoint)."""
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
+        if step <= self.skip_through:
+            return
         ts = int(time.time() * 1000)
         self._pending.extend(Metric(k, float(v), ts, int(step)) for k, v in metrics.items() if not math.isnan(v))
-        if len(self._pending) >= _MAX_METRICS_PER_BATCH or time.monotonic() - self._last_flush > self.flush_every:
+        if self.flush_every is not None and (
+            len(self._pending) >= _MAX_METRICS_PER_BATCH or time.monotonic() - self._last_flush > self.flush_every
+        ):
             self.flush()
+
+    def pending(self) -> list[tuple[str, float, int, int]]:
+        """The metric points not yet sent: (key, value, timestamp ms, step)."""
+        return [(m.key, m.value, m.timestamp, m.step) for m in self._pending]
+
+    def drop_pending(self) -> None:
+        self._pending.clear()
+
+    def relog(self, points: list[tuple[str, float, int, int]]) -> None:
+        """Send points saved in a checkpoint (with their original timestamps)."""
+        self._pending.extend(Metric(k, v, ts, step) for k, v, ts, step in points)
+        self.flush()
 
     def flush(self) -> None:
         for i in range(0, len(self._pending), _MAX_METRICS_PER_BATCH):

@@ -7,18 +7,22 @@ dict -> the `log` callback (tracking). Learners and schemes never log.
 
 from __future__ import annotations
 
+import math
+import signal
+import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import pandas as pd
 import torch
 
 from oprl_cli import obs as obs_util
-from oprl_cli.balance import RewardScheme, Trajectory, make_scheme
+from oprl_cli.balance import RewardScheme, Trajectory, has_network, make_scheme
 from oprl_cli.config import RunConfig
 from oprl_cli.learners.a2c import A2C
 from oprl_cli.learners.dqn import DQN
@@ -29,6 +33,68 @@ Learner = DQN | A2C
 
 LogFn = Callable[[dict[str, float], int], None]
 ProgressFn = Callable[[dict[str, Any]], None]
+
+
+class Checkpointer(Protocol):
+    """Where the loop's full state goes (runner.RunCheckpointer writes files and flushes the run's metrics)."""
+
+    def due(self, env_steps: int) -> bool: ...
+
+    def save(self, state: dict[str, Any], env_steps: int) -> None: ...
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM: the loop stopped at a consistent point after saving a checkpoint."""
+
+    def __init__(self, signame: str, env_steps: int, saved: bool):
+        super().__init__(f"{signame} at env step {env_steps}")
+        self.signame, self.env_steps, self.saved = signame, env_steps, saved
+        self.run_id: str | None = None  # filled in by the runner
+
+
+class Diverged(RuntimeError):
+    """A loss, a metric or a parameter became NaN or Inf: the run is aborted (its last good checkpoint kept)."""
+
+
+@contextmanager
+def _stop_requests() -> Iterator[dict[str, str]]:
+    """SIGINT / SIGTERM set a flag the loop checks once per iteration (so it stops where its state is
+    consistent); a second SIGINT (Ctrl-C twice) interrupts at once, a repeated SIGTERM (a sweep driver
+    forwarding the stop) is ignored. Only in the main thread (elsewhere: no handlers)."""
+    flag: dict[str, str] = {}
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum, frame):
+        if flag:
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
+        flag["signal"] = signal.Signals(signum).name
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield flag
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def _check_finite(values: dict[str, float], env_steps: int) -> None:
+    """Losses must stay finite (other metrics may be NaN by definition, e.g. an explained variance of
+    constant returns)."""
+    bad = {k: v for k, v in values.items() if "loss" in k and not math.isfinite(v)}
+    if bad:
+        named = ", ".join(f"{k} = {v}" for k, v in bad.items())
+        raise Diverged(f"non-finite {named} at env step {env_steps}")
+
+
+def _check_parameters(modules: dict[str, torch.nn.Module], env_steps: int) -> None:
+    for name, module in modules.items():
+        for pname, param in module.named_parameters():
+            if not torch.isfinite(param).all():
+                raise Diverged(f"non-finite parameter {name}.{pname} at env step {env_steps}")
 
 
 @dataclass
@@ -123,8 +189,21 @@ class _Clock:
         return out
 
 
-def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None = None) -> TrainResult:
-    """Train `cfg.learner` on `cfg.env` under `cfg.scheme` for `cfg.total_steps` env steps."""
+def train(
+    cfg: RunConfig,
+    log: LogFn | None = None,
+    progress: ProgressFn | None = None,
+    checkpointer: Checkpointer | None = None,
+    resume: dict[str, Any] | None = None,
+) -> TrainResult:
+    """Train `cfg.learner` on `cfg.env` under `cfg.scheme` for `cfg.total_steps` env steps.
+
+    With `checkpointer`, the loop's full state is saved when it says so, and on SIGINT/SIGTERM before
+    raising `Interrupted`. With `resume` (a saved state), training continues from it: exactly, when the
+    envs could be saved (pure-Python envs such as charging & delivery); envs that cannot be pickled (ViZDoom)
+    start fresh episodes at the resume point, seeded from (seed, env steps), and the unfinished episodes
+    and A2C's unfinished rollout at the checkpoint are dropped.
+    """
     log = log or (lambda metrics, step: None)
     info, scheme, learner = build(cfg)
     names = info.objective_names
@@ -135,76 +214,122 @@ def train(cfg: RunConfig, log: LogFn | None = None, progress: ProgressFn | None 
     recent_main: deque[float] = deque(maxlen=20)
     window: dict[str, list[float]] = {}
     env_steps = episodes = 0
-    start = last_log_time = last_progress = time.perf_counter()
     last_log_steps = 0
+    if resume is not None:
+        learner.load_state_dict(resume["learner"])
+        scheme.load_state_dict(resume["scheme"])
+        torch.set_rng_state(resume["torch_rng"])
+        env_steps, episodes, last_log_steps = resume["env_steps"], resume["episodes"], resume["last_log_steps"]
+        recent_main.extend(resume["recent_main"])
+        window = resume["window"]
+        if resume["envs"] is not None and venv.restore(resume["envs"]):
+            obs, running = resume["obs"], resume["running"]
+        else:
+            fresh = int(np.random.SeedSequence([cfg.seed, env_steps]).generate_state(1)[0] % 2**31)
+            obs, _ = venv.reset(seed=fresh)
+            learner.restart_episodes()
+    modules = {"learner": learner.net if isinstance(learner, A2C) else learner.q}
+    if has_network(scheme):
+        modules["weight_net"] = scheme.net
+
+    def snapshot() -> dict[str, Any]:
+        _check_parameters(modules, env_steps)  # never save a diverged state as the latest checkpoint
+        return {
+            "env_steps": env_steps,
+            "episodes": episodes,
+            "last_log_steps": last_log_steps,
+            "recent_main": list(recent_main),
+            "window": window,
+            "learner": learner.state_dict(),
+            "scheme": scheme.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "envs": venv.snapshot(),
+            "obs": obs,
+            "running": running,
+        }
+
+    start = last_log_time = last_progress = time.perf_counter()
     clock = _Clock()
     try:
-        while env_steps < cfg.total_steps:
-            # 1. act in the envs with the learner's exploring policy
-            actions = learner.act(obs, env_steps)
-            clock.lap("act")
-            step = venv.step(actions)
-            clock.lap("env")
-            learner.observe(obs, actions, step)
-            for i, ep in enumerate(running):
-                ep.add(obs, i, int(actions[i]), step.rewards[i])
-            obs = step.obs
-            clock.lap("store")
-            before, env_steps = env_steps, env_steps + cfg.n_envs
-            if 0 < cfg.fail_at_step <= env_steps:
-                raise RuntimeError(f"fail_at_step={cfg.fail_at_step} reached (a deliberate test failure)")
+        with _stop_requests() as stop:
+            while env_steps < cfg.total_steps:
+                # 1. act in the envs with the learner's exploring policy
+                actions = learner.act(obs, env_steps)
+                clock.lap("act")
+                step = venv.step(actions)
+                clock.lap("env")
+                learner.observe(obs, actions, step)
+                for i, ep in enumerate(running):
+                    ep.add(obs, i, int(actions[i]), step.rewards[i])
+                obs = step.obs
+                clock.lap("store")
+                before, env_steps = env_steps, env_steps + cfg.n_envs
+                if 0 < cfg.fail_at_step <= env_steps:
+                    raise RuntimeError(f"fail_at_step={cfg.fail_at_step} reached (a deliberate test failure)")
 
-            # 2. finished episodes go to the scheme (OP-RL's trajectory buffer) and to tracking
-            for i in np.flatnonzero(step.terminated | step.truncated):
-                traj = running[i].finish(empty_obs)
-                scheme.observe_episode(traj)
-                totals = traj.rewards.sum(axis=0)
-                episodes += 1
-                recent_main.append(float(totals[0]))
-                ep_metrics = {f"rollout/{n}": float(v) for n, v in zip(names, totals, strict=True)}
-                ep_metrics["rollout/ep_len"] = float(traj.length)
-                ep_metrics["rollout/balanced_return"] = _balanced_return(scheme, traj)
-                log(ep_metrics, env_steps)
-            clock.lap("episodes")
+                # 2. finished episodes go to the scheme (OP-RL's trajectory buffer) and to tracking
+                for i in np.flatnonzero(step.terminated | step.truncated):
+                    traj = running[i].finish(empty_obs)
+                    scheme.observe_episode(traj)
+                    totals = traj.rewards.sum(axis=0)
+                    episodes += 1
+                    recent_main.append(float(totals[0]))
+                    ep_metrics = {f"rollout/{n}": float(v) for n, v in zip(names, totals, strict=True)}
+                    ep_metrics["rollout/ep_len"] = float(traj.length)
+                    ep_metrics["rollout/balanced_return"] = _balanced_return(scheme, traj)
+                    log(ep_metrics, env_steps)
+                clock.lap("episodes")
 
-            # 3. balance: OP-RL's WeightUpdate phase once its buffer holds M trajectories
-            if scheme.ready():
-                log(scheme.update(), env_steps)
-            clock.lap("balance")
+                # 3. balance: OP-RL's WeightUpdate phase once its buffer holds M trajectories
+                if scheme.ready():
+                    balancer = scheme.update()
+                    _check_finite(balancer, env_steps)
+                    _check_parameters({"weight_net": modules["weight_net"]}, env_steps)
+                    log(balancer, env_steps)
+                clock.lap("balance")
 
-            # 4. learn: the learner's own schedule, on batches scalarised with the current weights
-            for _ in range(learner.updates_due(before, env_steps)):
-                for key, value in learner.update(learner.next_batch(), scheme).items():
-                    window.setdefault(key, []).append(value)
-            clock.lap("update")
+                # 4. learn: the learner's own schedule, on batches scalarised with the current weights
+                for _ in range(learner.updates_due(before, env_steps)):
+                    metrics = learner.update(learner.next_batch(), scheme)
+                    _check_finite(metrics, env_steps)
+                    for key, value in metrics.items():
+                        window.setdefault(key, []).append(value)
+                clock.lap("update")
 
-            # 5. periodic learner metrics and progress
-            now = time.perf_counter()
-            if env_steps - last_log_steps >= cfg.log_interval or env_steps >= cfg.total_steps:
-                metrics = {k: float(np.mean(v)) for k, v in window.items()}
-                if isinstance(learner, DQN):
-                    metrics["rollout/epsilon"] = learner.epsilon(env_steps)
-                metrics["perf/sps"] = (env_steps - last_log_steps) / max(now - last_log_time, 1e-9)
-                metrics.update(clock.shares())
-                log(metrics, env_steps)
-                window.clear()
-                last_log_steps, last_log_time = env_steps, now
-            if progress and (now - last_progress > 0.25 or env_steps >= cfg.total_steps):
-                main = float(np.mean(recent_main)) if recent_main else 0.0
-                progress(
-                    {
-                        "env_steps": env_steps,
-                        "total_steps": cfg.total_steps,
-                        "episodes": episodes,
-                        "main": main,
-                        "main_name": names[0],
-                    }
-                )
-                last_progress = now
-            clock.lap("log")
+                # 5. periodic learner metrics, progress and checkpoints
+                now = time.perf_counter()
+                if env_steps - last_log_steps >= cfg.log_interval or env_steps >= cfg.total_steps:
+                    metrics = {k: float(np.mean(v)) for k, v in window.items()}
+                    if isinstance(learner, DQN):
+                        metrics["rollout/epsilon"] = learner.epsilon(env_steps)
+                    metrics["perf/sps"] = (env_steps - last_log_steps) / max(now - last_log_time, 1e-9)
+                    metrics.update(clock.shares())
+                    log(metrics, env_steps)
+                    window = {}
+                    last_log_steps, last_log_time = env_steps, now
+                if progress and (now - last_progress > 0.25 or env_steps >= cfg.total_steps):
+                    main = float(np.mean(recent_main)) if recent_main else 0.0
+                    progress(
+                        {
+                            "env_steps": env_steps,
+                            "total_steps": cfg.total_steps,
+                            "episodes": episodes,
+                            "main": main,
+                            "main_name": names[0],
+                        }
+                    )
+                    last_progress = now
+                if stop:
+                    if checkpointer is not None:
+                        checkpointer.save(snapshot(), env_steps)
+                    raise Interrupted(stop["signal"], env_steps, checkpointer is not None)
+                if checkpointer is not None and env_steps < cfg.total_steps and checkpointer.due(env_steps):
+                    checkpointer.save(snapshot(), env_steps)
+                clock.lap("log")
     finally:
         venv.close()
     wall = time.perf_counter() - start
+    _check_parameters(modules, env_steps)
     evaluation = evaluate(cfg, info, learner, scheme, cfg.eval_episodes)
     return TrainResult(env_steps, episodes, wall, info, learner, scheme, evaluation)
 

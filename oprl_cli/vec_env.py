@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import pickle
+import signal
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -68,6 +70,19 @@ class SyncVecEnv:
             resets,
         )
 
+    def snapshot(self) -> bytes | None:
+        """The envs pickled (their episodes and RNGs), or None when they cannot be (an engine process)."""
+        try:
+            return pickle.dumps(self.envs)
+        except Exception:
+            return None
+
+    def restore(self, data: bytes) -> bool:
+        for env in self.envs:
+            env.close()
+        self.envs = pickle.loads(data)
+        return True
+
     def close(self) -> None:
         for env in self.envs:
             env.close()
@@ -79,6 +94,7 @@ def _worker(remote, parent_remote, cfg, indices: list[int], cpu: int | None) -> 
 
     parent_remote.close()
     torch.set_num_threads(1)  # DESIGN.md: with env workers, two torch threads collapsed throughput
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the trainer handles it
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
     from oprl_cli.registry import make_env
@@ -163,6 +179,13 @@ class ProcVecEnv:
             [i for p in parts for i in p.infos],
             [i for p in parts for i in p.reset_infos],
         )
+
+    def snapshot(self) -> None:
+        """Envs in worker processes are not saved (a resume restarts their episodes)."""
+        return None
+
+    def restore(self, data: bytes) -> bool:
+        return False
 
     def close(self) -> None:
         for remote in self.remotes:

@@ -53,3 +53,8 @@ def oprl_cli(*args, env=None, timeout=120):
         env={**os.environ, **(env or {})},
         timeout=timeout,
     )
+
+
+def flat(text: str) -> str:
+    """Console output with rich's line wrapping undone."""
+    return " ".join(text.split())

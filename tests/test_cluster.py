@@ -13,7 +13,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from conftest import oprl_cli
+from conftest import flat, oprl_cli
 from mlflow.tracking import MlflowClient
 from test_sweep import tiny_experiments
 
@@ -97,7 +97,7 @@ def test_a_ray_sweep_against_a_tracking_server_then_a_table_from_it(tmp_path, se
     sweep += ["--budget", "tiny", "--only", "main", "--only", "oprl", "--experiments", str(experiments)]
     first = oprl_cli(*sweep, timeout=300)
     assert first.returncode == 0, first.stderr + first.stdout
-    assert "4 finished, 0 skipped" in first.stdout and "Ray (" in first.stdout
+    assert "4 finished (0 of them resumed), 0 skipped" in flat(first.stdout) and "Ray (" in first.stdout
 
     client = MlflowClient(server)
     exp = client.get_experiment_by_name("oprl-delivery")
@@ -139,7 +139,7 @@ def test_a_ray_sweep_against_a_tracking_server_then_a_table_from_it(tmp_path, se
     assert f"tracking store: {server}" in readme and "seeds found: 0" in readme
 
     again = oprl_cli(*sweep, timeout=300)
-    assert again.returncode == 0 and "0 finished, 4 skipped" in again.stdout
+    assert again.returncode == 0 and "0 finished (0 of them resumed), 4 skipped" in flat(again.stdout)
     assert len(children_runs(client, parent.info.run_id)) == 4
 
 

@@ -90,12 +90,13 @@ class OPRL(RewardScheme):
         n = len(returns)
         metrics = {
             "balancer/iteration": float(self.iteration),
-            "balancer/loss": float(np.mean(losses)) if losses else float("nan"),
             "balancer/pair_accuracy": accuracy,
             "balancer/ordered_pair_share": len(pairs) / max(n * (n - 1) / 2, 1),
             "balancer/buffer_best_main": float(returns[:, 0].max()),
             "balancer/buffer_mean_main": float(returns[:, 0].mean()),
         }
+        if losses:  # no strictly ordered pair, no loss (rather than a NaN that would read as divergence)
+            metrics["balancer/loss"] = float(np.mean(losses))
         self.buffer.retain(self.cfg.retain)
         while self.pending and not self.buffer.full:
             self.buffer.add(self.pending.pop(0))
@@ -118,6 +119,7 @@ class OPRL(RewardScheme):
             "buffer": self.buffer.state_dict(),
             "pending": self.pending,
             "iteration": self.iteration,
+            "rng": self.rng.bit_generator.state,
         }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
@@ -125,3 +127,4 @@ class OPRL(RewardScheme):
         self.optimizer.load_state_dict(state["optimizer"])
         self.buffer.load_state_dict(state["buffer"])
         self.pending, self.iteration = state["pending"], state["iteration"]
+        self.rng.bit_generator.state = state["rng"]

@@ -250,9 +250,27 @@ class A2C:
         self.net.load_state_dict(state)
 
     def state_dict(self) -> dict[str, object]:
-        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict(), "n_updates": self.n_updates}
+        """Everything, including the unfinished rollout and the envs' LSTM states (exact resume)."""
+        return {
+            "net": self.net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "n_updates": self.n_updates,
+            "rollout": vars(self.storage).copy(),
+            "state": self.state,
+            "starts": self.starts,
+            "last_obs": self.last_obs,
+        }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         self.net.load_state_dict(state["net"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.n_updates = state["n_updates"]
+        vars(self.storage).update(state["rollout"])
+        self.state, self.starts, self.last_obs = state["state"], state["starts"], state["last_obs"]
+
+    def restart_episodes(self) -> None:
+        """The envs restarted (resume without saved envs): drop the unfinished rollout, zero the LSTM states."""
+        self.storage.pos = 0
+        self.state = self.net.initial_state(self.n_envs)
+        self.starts = np.ones(self.n_envs, np.float32)
+        self.last_obs = None

@@ -96,6 +96,7 @@ class DQN:
             "optimizer": self.optimizer.state_dict(),
             "replay": self.replay.state_dict(),
             "n_updates": self.n_updates,
+            "rng": self.rng.bit_generator.state,
         }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
@@ -104,3 +105,7 @@ class DQN:
         self.optimizer.load_state_dict(state["optimizer"])
         self.replay.load_state_dict(state["replay"])
         self.n_updates = state["n_updates"]
+        self.rng.bit_generator.state = state["rng"]
+
+    def restart_episodes(self) -> None:
+        """The envs restarted (resume without saved envs): nothing to do, the replay holds whole transitions."""

@@ -1,0 +1,108 @@
+"""Checkpoint files: written atomically, read newest first with a fallback.
+
+A checkpoint is one `torch.save` file `ckpt-<env steps>.pt` in the run's checkpoint folder
+(`<store>/checkpoints/<run id>/` for a local store, `$OPRL_CHECKPOINTS/<run id>/` or
+`~/.cache/oprl/checkpoints/<run id>/` for a tracking server; the folder is the run's `checkpoint_dir`
+tag). Each is written to a temporary file, fsynced, then renamed over its final name, so a crash
+mid-write never leaves a partial file under a checkpoint's name; the newest `keep` are kept. Reading
+tries the newest first and falls back to older ones when a file is unreadable (truncated, corrupt).
+
+These are our own trusted files (they hold numpy arrays, RNG states and pickled environments), so they
+are loaded with `weights_only=False`; never point `--resume` at a checkpoint folder you did not write.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from oprl_cli.config import ConfigError
+
+FORMAT = 1
+"""Bumped when the layout of a checkpoint changes; older ones are refused with a message."""
+
+_NAME = re.compile(r"^ckpt-(\d{12})\.pt$")
+
+
+def default_root() -> Path:
+    return Path(os.environ.get("OPRL_CHECKPOINTS", Path.home() / ".cache" / "oprl" / "checkpoints"))
+
+
+def files(directory: Path) -> list[tuple[int, Path]]:
+    """(env steps, path) of the checkpoints in `directory`, newest first."""
+    if not directory.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in directory.iterdir() if (m := _NAME.match(p.name))]
+    return sorted(found, reverse=True)
+
+
+def save(directory: Path, env_steps: int, state: dict[str, Any], keep: int = 2) -> Path:
+    """Write `state` as the checkpoint of `env_steps` (atomically), then drop all but the newest `keep`."""
+    directory.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save({"format": FORMAT, "env_steps": env_steps, **state}, buf)
+    final = directory / f"ckpt-{env_steps:012d}.pt"
+    fd, tmp = tempfile.mkstemp(prefix=".ckpt-", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.getbuffer())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # the rename itself survives a power cut
+    finally:
+        os.close(dir_fd)
+    for _, old in files(directory)[keep:]:
+        old.unlink(missing_ok=True)
+    return final
+
+
+@dataclass
+class Loaded:
+    state: dict[str, Any]
+    path: Path
+    skipped: list[str] = field(default_factory=list)
+    """'<file>: <why>' for each newer checkpoint that could not be read."""
+
+
+def load_latest(directory: Path) -> Loaded | None:
+    """The newest readable checkpoint (None when there is none at all); ConfigError if every one is unreadable."""
+    candidates = files(directory)
+    if not candidates:
+        return None
+    skipped = []
+    for _, path in candidates:
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # truncated zip, bad pickle, wrong magic number, ...
+            skipped.append(f"{path.name}: unreadable ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})")
+            continue
+        if not isinstance(state, dict) or state.get("format") != FORMAT:
+            skipped.append(f"{path.name}: not an oprl checkpoint of format {FORMAT}")
+            continue
+        return Loaded(state, path, skipped)
+    raise ConfigError(f"no readable checkpoint in {directory}: " + "; ".join(skipped))
+
+
+def remove(directory: Path) -> None:
+    """Delete a run's checkpoints (and the folder, when nothing else is in it)."""
+    for _, path in files(directory):
+        path.unlink(missing_ok=True)
+    for tmp in directory.glob(".ckpt-*.tmp") if directory.is_dir() else []:
+        tmp.unlink(missing_ok=True)
+    try:
+        directory.rmdir()
+    except OSError:
+        pass
