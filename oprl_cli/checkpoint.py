@@ -106,3 +106,37 @@ def remove(directory: Path) -> None:
         directory.rmdir()
     except OSError:
         pass
+
+
+def _measure(env: str, budget: str, scheme: str, total_steps: int, every: int) -> None:
+    """Train one run with a checkpoint every `every` env steps; print each checkpoint's size and write time."""
+    import time
+
+    from oprl_cli.config import resolve
+    from oprl_cli.trainer import train
+
+    class Timed:
+        def due(self, env_steps: int) -> bool:
+            return env_steps % every == 0
+
+        def save(self, state: dict[str, Any], env_steps: int) -> None:
+            start = time.perf_counter()
+            path = save(directory, env_steps, state)
+            ms = (time.perf_counter() - start) * 1000
+            print(f"{env} {scheme} env step {env_steps}: {path.stat().st_size / 1e6:.1f} MB written in {ms:.0f} ms")
+
+    cfg = resolve(env, budget, {"scheme.name": scheme, "total_steps": total_steps})
+    with tempfile.TemporaryDirectory() as tmp:
+        directory = Path(tmp)
+        start = time.perf_counter()
+        result = train(cfg, checkpointer=Timed())
+        wall = time.perf_counter() - start
+    print(f"training {wall:.1f} s ({result.env_steps / wall:.0f} env steps/s)")
+
+
+if __name__ == "__main__":
+    # python -m oprl_cli.checkpoint ENV BUDGET SCHEME TOTAL_STEPS EVERY, e.g. doom quick oprl 64000 16000
+    import sys
+
+    env_, budget_, scheme_, total_, every_ = sys.argv[1:6]
+    _measure(env_, budget_, scheme_, int(total_), int(every_))

@@ -213,11 +213,16 @@ def by_hash(store):
     return out
 
 
-def test_ctrl_c_on_a_sweep_checkpoints_its_children_and_a_rerun_resumes_them(tmp_path):
+def checkpointing_sweep(tmp_path):
+    """The tiny grids, 6,000 steps a child, a checkpoint every 500 steps; and a fresh store."""
     experiments = tiny_experiments(tmp_path / "experiments.toml", seeds=(0,), steps=6000)
     text = experiments.read_text().replace("log_interval = 200", 'log_interval = 200\n"checkpoint.every_steps" = 500')
     experiments.write_text(text)
-    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    return experiments, f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+
+
+def test_ctrl_c_on_a_sweep_checkpoints_its_children_and_a_rerun_resumes_them(tmp_path):
+    experiments, store = checkpointing_sweep(tmp_path)
     proc = spawn(*sweep_cmd(store, experiments))
     wait_for(lambda: len(checkpoints_of(tmp_path / "mlruns")) >= 2, what="both running children's checkpoints")
     os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole process group
@@ -239,10 +244,7 @@ def test_ctrl_c_on_a_sweep_checkpoints_its_children_and_a_rerun_resumes_them(tmp
 
 
 def test_kill_9_of_one_child_fails_it_alone_and_a_rerun_resumes_it(tmp_path):
-    experiments = tiny_experiments(tmp_path / "experiments.toml", seeds=(0,), steps=6000)
-    text = experiments.read_text().replace("log_interval = 200", 'log_interval = 200\n"checkpoint.every_steps" = 500')
-    experiments.write_text(text)
-    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    experiments, store = checkpointing_sweep(tmp_path)
     proc = spawn(*sweep_cmd(store, experiments))
     (victim,) = wait_for(lambda: checkpoints_of(tmp_path / "mlruns")[:1], what="a child's checkpoint")
     client = MlflowClient(store)
@@ -263,10 +265,7 @@ def test_kill_9_of_one_child_fails_it_alone_and_a_rerun_resumes_it(tmp_path):
 
 
 def test_a_sweep_rerun_resumes_children_left_running_by_a_killed_driver(tmp_path):
-    experiments = tiny_experiments(tmp_path / "experiments.toml", seeds=(0,), steps=6000)
-    text = experiments.read_text().replace("log_interval = 200", 'log_interval = 200\n"checkpoint.every_steps" = 500')
-    experiments.write_text(text)
-    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    experiments, store = checkpointing_sweep(tmp_path)
     proc = spawn(*sweep_cmd(store, experiments, "--only", "oprl"))  # main (3) + oprl (1)
     wait_for(lambda: len(checkpoints_of(tmp_path / "mlruns")) >= 2, what="two children's checkpoints")
     os.killpg(proc.pid, signal.SIGKILL)  # driver and children at once: nobody ends any run
@@ -389,3 +388,29 @@ def test_a_corrupt_cached_scenario_is_rewritten_instead_of_crashing_the_engine(t
     env.reset(seed=0)
     env.close()
     assert wad.read_bytes() == generate(Scenario())[0]
+
+
+def test_a_doom_run_resumes_from_its_checkpoint_with_fresh_episodes(tmp_path):
+    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    sets = ["total_steps=4000", "n_envs=4", "env_workers=2", "eval_episodes=1", "log_interval=200"]
+    sets += ["doom.scenario.episode_steps=100", "checkpoint.every_steps=400"]
+    sets += ["scheme.oprl.capacity=4", "scheme.oprl.retain=2", "scheme.oprl.weight_updates=5"]
+    args = ["train", "--env", "doom", "--scheme", "oprl", "--tracking-uri", store, "--experiments", str(EXPERIMENTS)]
+    proc = spawn(*args, *[x for item in sets for x in ("--set", item)])
+    (run_id,) = wait_for(lambda: checkpoints_of(tmp_path / "mlruns"), timeout=180, what="a first checkpoint")
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    client = MlflowClient(store)
+    step = int(client.get_run(run_id).data.tags["checkpoint_step"])
+    iterations = [m.value for m in client.get_metric_history(run_id, "balancer/iteration")]
+
+    resumed = oprl_cli("train", "--resume", run_id, "--tracking-uri", store, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    run = client.get_run(run_id)
+    assert run.info.status == "FINISHED" and run.data.tags["resumed"] == f"{step};"
+    loss_steps = [m.step for m in client.get_metric_history(run_id, "train/policy_loss")]
+    assert loss_steps == sorted(set(loss_steps)) and loss_steps[-1] >= 4000 - 4  # each step logged once
+    after = [m.value for m in client.get_metric_history(run_id, "balancer/iteration")][len(iterations) :]
+    assert iterations and after and after[0] == iterations[-1] + 1  # OP-RL's state came back with the run
+    assert "policy.pt" in {a.path for a in client.list_artifacts(run_id)}
