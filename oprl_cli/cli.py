@@ -433,6 +433,49 @@ def table(
     console.print(f"browse the runs:  {ui_command(tracker.uri)}", markup=False, soft_wrap=True)
 
 
+@app.command()
+def bench(
+    quick: Annotated[bool, typer.Option("--quick", help="Small sizes: the whole bench in a few minutes.")] = False,
+    only: Annotated[
+        list[str] | None,
+        typer.Option(help="Run only this section (repeatable): delivery, doom, balancer, tracking, memory."),
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Folder for bench.json and README.md.")] = Path("results/bench"),
+    tracking_uri: TrackingUri = None,
+) -> None:
+    """Measure throughput, scaling and overhead (median of repeats, each against its limit); log them to MLflow."""
+    from oprl_cli.bench import SECTIONS, Sizes, metric_key, run, write
+
+    sections = list(dict.fromkeys(only or SECTIONS))
+    for name in sections:
+        if name not in SECTIONS:
+            raise fail(f"--only {name!r}: unknown section; allowed: {', '.join(SECTIONS)}")
+    try:
+        tracker = _tracker(tracking_uri)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    command = shlex.join(["oprl", *sys.argv[1:]])
+    sizes = Sizes.quick() if quick else Sizes()
+    result = run(sections, sizes, lambda name: console.print(f"bench: {name} ...", markup=False))
+    files = write(result, out, command)
+    handle = tracker.start_run(
+        "oprl-bench",
+        f"bench__{'quick' if quick else 'full'}",
+        {"kind": "bench"},
+        {"sections": ",".join(sections), "quick": quick, **result.machine},
+    )
+    handle.log_metrics({metric_key(f): f.median for f in result.figures}, 0)
+    handle.log_metrics({metric_key(f) + "_ratio": f.ratio for f in result.figures if f.ratio is not None}, 0)
+    for path in files:
+        handle.log_text(path.read_text(), path.name)
+    handle.finish("FINISHED")
+    import pandas as pd
+
+    frame = pd.DataFrame([f.row() for f in result.figures])[["figure", "median", "min", "max", "unit", "ratio"]]
+    console.print(_rich_table("oprl bench (median, min-max of repeats; ratio = median / limit)", frame))
+    console.print(f"wrote {', '.join(str(p) for p in files)}; MLflow run {handle.run_id}", markup=False, soft_wrap=True)
+
+
 def main() -> None:
     """Console entry point: usage errors become one line on stderr with exit code 2."""
     try:

@@ -7,6 +7,7 @@ the store however it was started.
 from __future__ import annotations
 
 import os
+import resource
 import socket
 import time
 from collections.abc import Callable
@@ -190,7 +191,12 @@ def execute(
             handle.log_torch(result.scheme.net.state_dict(), "weight_net.pt")
         _log_evaluation(handle, result.evaluation, result.env_steps, "eval_trace.csv")
         handle.log_metrics(
-            {"perf/wall_seconds": result.wall_seconds, "perf/mean_sps": result.env_steps / result.wall_seconds},
+            {
+                "perf/wall_seconds": result.wall_seconds,
+                "perf/mean_sps": result.env_steps / result.wall_seconds,
+                # this process's peak so far (a sweep worker runs several children one after the other)
+                "perf/peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            },
             result.env_steps,
         )
         handle.set_tags({"env_steps": str(result.env_steps)})

@@ -1,0 +1,38 @@
+"""`oprl bench` end to end on its cheapest section, with a real store (figures printed, not asserted)."""
+
+import json
+
+from conftest import oprl_cli
+from mlflow.tracking import MlflowClient
+
+
+def test_bench_writes_json_markdown_and_an_mlflow_run(tmp_path, store):
+    out = tmp_path / "bench"
+    result = oprl_cli("bench", "--quick", "--only", "balancer", "--out", str(out), "--tracking-uri", store, timeout=300)
+    assert result.returncode == 0, result.stderr
+    data = json.loads((out / "bench.json").read_text())
+    names = [f["figure"] for f in data["figures"]]
+    assert [n for n in names if n.startswith("OP-Pareto ranking, M = ")] == [
+        f"OP-Pareto ranking, M = {m}" for m in (100, 300, 1000, 3000)
+    ]
+    for figure in data["figures"]:
+        assert figure["repeats"] >= 1 and figure["min"] <= figure["median"] <= figure["max"]
+    exponent = next(f for f in data["figures"] if f["figure"].startswith("OP-Pareto ranking: fitted growth"))
+    assert 1.0 < exponent["median"] < 3.0  # all pairs: about M^2, whatever the machine's speed
+    assert (
+        "## balancer" in (out / "README.md").read_text()
+        and "Regenerate: `oprl bench --quick" in (out / "README.md").read_text()
+    )
+    client = MlflowClient(store)
+    (run,) = client.search_runs([client.get_experiment_by_name("oprl-bench").experiment_id])
+    assert run.info.status == "FINISHED" and "bench/balancer/OP_Pareto_ranking_M_300" in run.data.metrics
+    assert {"bench.json", "README.md"} <= {a.path for a in client.list_artifacts(run.info.run_id)}
+
+
+def test_bench_refuses_an_unknown_section(tmp_path, store):
+    result = oprl_cli("bench", "--only", "gpu", "--tracking-uri", store)
+    assert result.returncode == 2
+    assert (
+        result.stderr.strip()
+        == "error: --only 'gpu': unknown section; allowed: delivery, doom, balancer, tracking, memory"
+    )
