@@ -248,11 +248,13 @@ def bench_delivery(sizes: Sizes) -> list[Figure]:
 
 # -- Doom ----------------------------------------------------------------------------------------------------
 def bench_doom(sizes: Sizes) -> list[Figure]:
-    from envs.doom.report import parallel_steps_per_second, random_steps_per_second
+    from envs.doom.report import parallel_steps_per_second
     from oprl_cli.config import resolve
 
     cores = sorted(os.sched_getaffinity(0))
-    one = [random_steps_per_second(cores[0], sizes.doom_env_steps, seed=r) for r in range(sizes.repeats)]
+    # each in a fresh process pinned with its engine to one core (run in this process after the other
+    # sections, the same loop gave about half: 2,352 vs 5,155 env steps/s per process)
+    one = [parallel_steps_per_second(cores[:1], sizes.doom_env_steps) for _ in range(sizes.repeats)]
     figures = [Figure("doom", "raw env, 1 pinned process", "env steps/s", one)]
     if len(cores) >= 2:
         two = [parallel_steps_per_second(cores[:2], sizes.doom_env_steps) for _ in range(sizes.repeats)]
