@@ -130,19 +130,10 @@ def _raw_env_sps(cfg, steps: int, n_envs: int) -> float:
 
 
 def _single_env_sps(cfg, steps: int) -> float:
+    from envs import random_policy_rate
     from oprl_cli.registry import make_env
 
-    env = make_env(cfg)
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).integers(int(env.action_space.n), size=steps)
-    start = time.perf_counter()
-    for a in actions:
-        _, _, term, trunc, _ = env.step(int(a))
-        if term or trunc:
-            env.reset()
-    elapsed = time.perf_counter() - start
-    env.close()
-    return steps / elapsed
+    return random_policy_rate(make_env(cfg), steps)
 
 
 def _trainer_sps(cfg) -> tuple[float, dict[str, float]]:

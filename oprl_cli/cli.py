@@ -52,9 +52,13 @@ def _parse_weights(text: str) -> tuple[float, ...]:
 
 
 def _tracker(uri: str | None):
+    """The store or server of `--tracking-uri`; one line and exit 2 when it cannot be opened."""
     from oprl_cli.tracking import Tracker
 
-    return Tracker(uri)
+    try:
+        return Tracker(uri)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
 
 
 @app.command()
@@ -355,10 +359,7 @@ def runs(
 
     if env not in ENV_NAMES:
         raise fail(f"unknown env {env!r}; allowed: {', '.join(ENV_NAMES)}")
-    try:
-        tracker = _tracker(tracking_uri)
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
+    tracker = _tracker(tracking_uri)
     frame = runs_frame(tracker, env, budget)
     if frame.empty:
         raise fail(f"no finished {env} runs{f' of budget {budget}' if budget else ''} in {tracker.uri}", 1)
@@ -450,10 +451,7 @@ def bench(
     for name in sections:
         if name not in SECTIONS:
             raise fail(f"--only {name!r}: unknown section; allowed: {', '.join(SECTIONS)}")
-    try:
-        tracker = _tracker(tracking_uri)
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
+    tracker = _tracker(tracking_uri)
     command = shlex.join(["oprl", *sys.argv[1:]])
     sizes = Sizes.quick() if quick else Sizes()
     result = run(sections, sizes, lambda name: console.print(f"bench: {name} ...", markup=False))

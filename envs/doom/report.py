@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from envs import random_policy_rate
 from envs.doom.env import DoomDefendLineAcidEnv
 from envs.doom.render import preview, save_png
 from envs.doom.scenario import Scenario
@@ -27,20 +28,7 @@ from envs.doom.scripted import ScriptedAgent, play
 
 def random_steps_per_second(cpu: int | None, steps: int, seed: int = 0, barrier=None) -> float:
     """Env steps per second of a uniform random policy (episodes reset as they end)."""
-    env = DoomDefendLineAcidEnv(cpu=cpu)
-    rng = np.random.default_rng(seed)
-    actions = rng.integers(env.action_space.n, size=steps)
-    env.reset(seed=seed)
-    if barrier is not None:
-        barrier.wait()
-    start = time.perf_counter()
-    for action in actions:
-        _, _, terminated, truncated, _ = env.step(int(action))
-        if terminated or truncated:
-            env.reset()
-    elapsed = time.perf_counter() - start
-    env.close()
-    return steps / elapsed
+    return random_policy_rate(DoomDefendLineAcidEnv(cpu=cpu), steps, seed, barrier)
 
 
 def _worker(cpu: int, steps: int, barrier, queue) -> None:
