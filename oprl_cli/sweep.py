@@ -199,11 +199,17 @@ class LocalBackend:
         slot.payload = payload
         return True
 
-    def _stop(self, slots: list[_Slot]) -> None:
+    @staticmethod
+    def _ask_to_stop(slots: list[_Slot]) -> None:
+        """SIGTERM to every worker running a child: it checkpoints and ends the child's run KILLED."""
         for slot in slots:
             if slot.payload is not None and slot.proc.is_alive():
                 os.kill(slot.proc.pid, signal.SIGTERM)
-            else:
+
+    def _stop(self, slots: list[_Slot]) -> None:
+        self._ask_to_stop(slots)
+        for slot in slots:
+            if slot.payload is None:
                 try:
                     slot.conn.send(None)
                 except (BrokenPipeError, OSError):
@@ -254,9 +260,7 @@ class LocalBackend:
                     continue  # already stopping: wait for the children's checkpoints
                 interrupted, deadline = True, time.monotonic() + self.STOP_GRACE_S
                 queue.clear()
-                for slot in slots:
-                    if slot.payload is not None and slot.proc.is_alive():
-                        os.kill(slot.proc.pid, signal.SIGTERM)
+                self._ask_to_stop(slots)
         if interrupted:
             raise KeyboardInterrupt
 
