@@ -257,28 +257,65 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
         raw_limit, raw_name = float(np.median(two)), "raw env, 2 pinned processes"
     else:
         raw_limit, raw_name = float(np.median(one)), "raw env, 1 pinned process"
-    cfg = resolve("doom", "quick", {"scheme.name": "main", "total_steps": sizes.doom_train_steps})
-    seconds, per_update = _learner_ceiling(cfg, max(5, sizes.update_repeats // 5))
-    ceiling = per_update / seconds
-    figures.append(
-        Figure(
-            "doom",
-            "A2C learner ceiling (update alone x env steps per update)",
-            "env steps/s",
-            [ceiling],
-            notes=f"one update ({cfg.a2c.n_steps} steps x {cfg.n_envs} envs) {seconds * 1000:.1f} ms median",
+    default = resolve("doom", "quick", _doom_main(sizes))
+    # issue 8's cut: a second torch thread for the learner while the env workers wait (with OpenMP's idle
+    # spin shortened, oprl_cli/__init__.py); one thread, the setting before the cut, is measured beside it
+    variants = [(f"torch_threads={default.torch_threads}", default)]
+    if default.torch_threads != 1:
+        variants.append(("torch_threads=1", resolve("doom", "quick", {**_doom_main(sizes), "torch_threads": 1})))
+    ceilings = {}
+    for label, cfg in variants:
+        seconds, per_update = _learner_ceiling(cfg, max(5, sizes.update_repeats // 5))
+        ceilings[label] = per_update / seconds
+        figures.append(
+            Figure(
+                "doom",
+                f"A2C learner ceiling, {label} (update alone x env steps per update)",
+                "env steps/s",
+                [ceilings[label]],
+                notes=f"one update ({cfg.a2c.n_steps} steps x {cfg.n_envs} envs) {seconds * 1000:.1f} ms median",
+            )
         )
-    )
-    runs = [_trainer_sps(cfg) for _ in range(max(1, sizes.repeats - 1))]
-    sps = [r[0] for r in runs]
-    shares = {k: float(np.mean([r[1].get(k, 0.0) for r in runs])) for k in runs[0][1]}
-    top = ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
-    note = f"16 envs, {cfg.env_workers} env workers; loop time: {top}; target >= 1,500 env steps/s"
-    figures.append(Figure("doom", f"A2C trainer (main) / {raw_name}", "env steps/s", sps, raw_name, raw_limit, note))
-    figures.append(
-        Figure("doom", "A2C trainer (main) / learner ceiling", "env steps/s", sps, "learner ceiling", ceiling)
-    )
+    # interleaved (A, B, A, B, ...): a slower spell of this shared machine hits both settings alike
+    runs: dict[str, list[tuple[float, dict[str, float]]]] = {label: [] for label, _ in variants}
+    for _ in range(sizes.repeats):
+        for label, cfg in variants:
+            runs[label].append(_trainer_sps(cfg))
+    for label, cfg in variants:
+        sps = [r[0] for r in runs[label]]
+        shares = {k: float(np.mean([r[1].get(k, 0.0) for r in runs[label]])) for k in runs[label][0][1]}
+        top = ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
+        note = f"16 envs, {cfg.env_workers} env workers; loop time: {top}; target >= 1,500 env steps/s"
+        figures.append(
+            Figure("doom", f"A2C trainer (main), {label} / {raw_name}", "env steps/s", sps, raw_name, raw_limit, note)
+        )
+        figures.append(
+            Figure(
+                "doom",
+                f"A2C trainer (main), {label} / its learner ceiling",
+                "env steps/s",
+                sps,
+                "ceiling",
+                ceilings[label],
+            )  # fmt: skip
+        )
+    if len(variants) == 2:
+        (new_label, _), (old_label, _) = variants
+        ratio = float(np.median([r[0] for r in runs[new_label]]) / np.median([r[0] for r in runs[old_label]]))
+        figures.append(
+            Figure(
+                "doom",
+                f"A2C trainer speed-up, {new_label} over {old_label} (issue 8's cut)",
+                "ratio",
+                [ratio],
+                notes="medians of the interleaved runs above",
+            )
+        )
     return figures
+
+
+def _doom_main(sizes: Sizes) -> dict[str, Any]:
+    return {"scheme.name": "main", "total_steps": sizes.doom_train_steps}
 
 
 # -- OP-RL balancer ------------------------------------------------------------------------------------------

@@ -28,6 +28,13 @@ app = typer.Typer(
 console = Console()
 err = Console(stderr=True)
 
+MainObjective = Annotated[
+    str | None,
+    typer.Option(
+        "--main",
+        help="mo:<id> envs: the main objective, by name or index [default: 0]; the others are auxiliaries.",
+    ),
+]
 TrackingUri = Annotated[
     str | None,
     typer.Option(
@@ -42,6 +49,19 @@ def fail(message: str, code: int = 2) -> typer.Exit:
     """One line on stderr, no traceback."""
     err.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
     return typer.Exit(code)
+
+
+def _main_override(env: str | None, main: str | None) -> dict[str, Any]:
+    """`--main` as the `mo.main` setting; only mo: envs have a choice (the paper fixes delivery's and doom's)."""
+    from envs.mo import is_mo
+
+    if main is None:
+        return {}
+    if not is_mo(env or ""):
+        raise ConfigError(
+            f"--main {main!r} is for mo:<gymnasium id> envs; {env or 'delivery'}'s main objective is fixed (objective 0)"
+        )
+    return {"mo.main": main}
 
 
 def _parse_weights(text: str) -> tuple[float, ...]:
@@ -63,7 +83,10 @@ def _tracker(uri: str | None):
 
 @app.command()
 def train(
-    env: Annotated[str | None, typer.Option(help="Environment: delivery or doom [default: delivery].")] = None,
+    env: Annotated[
+        str | None, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id> [default: delivery].")
+    ] = None,
+    main: MainObjective = None,
     scheme: Annotated[
         str | None, typer.Option(help="Reward scheme: main, fixed, dynamic, oprl [default: main].")
     ] = None,
@@ -95,6 +118,7 @@ def train(
             given = {
                 "--scheme": scheme, "--weights": weights, "--rule": rule, "--delta": delta, "--m": m,
                 "--gamma": gamma, "--seed": seed, "--budget": budget, "--set": set_, "--experiments": experiments,
+                "--main": main,
             }  # fmt: skip
             extra = [flag for flag, value in given.items() if value]
             if extra:
@@ -104,7 +128,7 @@ def train(
             tracker = _tracker(tracking_uri)
             cfg = resume_config(tracker, resume, env)
         else:
-            overrides: dict[str, Any] = {"scheme.name": scheme or "main"}
+            overrides: dict[str, Any] = {"scheme.name": scheme or "main", **_main_override(env, main)}
             if weights is not None:
                 overrides["scheme.weights"] = _parse_weights(weights)
             for flag, value in (
@@ -262,7 +286,8 @@ class SweepDisplay:
 @app.command()
 def compare(
     what: Annotated[str, typer.Argument(help="What to compare: baselines (every grid of the env).")],
-    env: Annotated[str, typer.Option(help="Environment: delivery or doom.")] = "delivery",
+    env: Annotated[str, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id>.")] = "delivery",
+    main: MainObjective = None,
     seeds: Annotated[
         int | None, typer.Option(help="Use seeds 0..N-1 [default: the env's seeds in experiments.toml].")
     ] = None,
@@ -297,7 +322,8 @@ def compare(
     if backend == "ray" and workers is not None:
         raise fail("--workers is for the local backend; with --backend ray set --cpus-per-child")
     try:
-        children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments)]
+        overrides = _main_override(env, main)
+        children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments, overrides)]
         tracker = _tracker(tracking_uri)
         runner = RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
     except ConfigError as exc:
@@ -346,7 +372,7 @@ def compare(
 
 @app.command()
 def runs(
-    env: Annotated[str, typer.Option(help="Environment: delivery or doom.")] = "delivery",
+    env: Annotated[str, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id>.")] = "delivery",
     budget: Annotated[str | None, typer.Option(help="Only runs of this budget.")] = None,
     out: Annotated[
         Path | None, typer.Option(help="Also write the listing and the per-setting summary as markdown.")
@@ -354,19 +380,24 @@ def runs(
     tracking_uri: TrackingUri = None,
 ) -> None:
     """List finished runs with their greedy evaluation, read from MLflow (never trains)."""
-    from oprl_cli.config import ENV_NAMES
+    from envs.mo import is_mo
+    from oprl_cli.config import ENV_CHOICES, ENV_NAMES
     from oprl_cli.tables import runs_frame, summary_frame
 
-    if env not in ENV_NAMES:
-        raise fail(f"unknown env {env!r}; allowed: {', '.join(ENV_NAMES)}")
+    if env not in ENV_NAMES and not is_mo(env):
+        raise fail(f"unknown env {env!r}; allowed: {ENV_CHOICES}")
     tracker = _tracker(tracking_uri)
     frame = runs_frame(tracker, env, budget)
     if frame.empty:
         raise fail(f"no finished {env} runs{f' of budget {budget}' if budget else ''} in {tracker.uri}", 1)
     from oprl_cli.config import RunConfig
-    from oprl_cli.registry import env_info, make_env
+    from oprl_cli.registry import env_info, make_env, mo_probe
 
-    summary = summary_frame(frame, env_info(make_env(RunConfig(env=env))).objective_names)
+    try:
+        info = mo_probe(env) if is_mo(env) else env_info(make_env(RunConfig(env=env)))
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    summary = summary_frame(frame, info.objective_names)
     frame = frame.drop(columns=["config_hash", "start_time"])
     console.print(frame.drop(columns=["run_id"]).to_string(index=False), markup=False, soft_wrap=True)
     console.print(summary.round(2).to_string(index=False), markup=False, soft_wrap=True)
@@ -394,7 +425,8 @@ def _rich_table(title: str, frame) -> Table:
 
 @app.command()
 def table(
-    env: Annotated[str, typer.Option(help="Environment: delivery, doom, or all.")] = "delivery",
+    env: Annotated[str, typer.Option(help="Environment: delivery, doom, all, or mo:<gymnasium id>.")] = "delivery",
+    main: MainObjective = None,
     format: Annotated[str, typer.Option("--format", help="Table files: markdown, csv or latex.")] = "markdown",
     out: Annotated[Path, typer.Option(help="Results folder; tables go to <out>/<env>/.")] = Path("results"),
     budget: Annotated[str | None, typer.Option(help="Budget of the runs [default: that of the newest sweep].")] = None,
@@ -402,25 +434,29 @@ def table(
     experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
 ) -> None:
     """Regenerate the paper's tables and figures from tracked runs (never trains)."""
-    from oprl_cli.tables import BUILDERS, FORMATS, latest_sweep, write
+    from oprl_cli.tables import BUILDERS, FORMATS, builder, folder, latest_sweep, write
 
     envs = list(BUILDERS) if env == "all" else [env]
+    try:
+        overrides = _main_override(env, main)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
     for name in envs:
-        if name not in BUILDERS:
-            raise fail(f"unknown env {name!r} for tables; allowed: {', '.join(BUILDERS)}, all")
+        if builder(name) is None:
+            raise fail(f"unknown env {name!r} for tables; allowed: {', '.join(BUILDERS)}, all, mo:<gymnasium id>")
     if format not in FORMATS:
         raise fail(f"--format {format!r}: allowed: {', '.join(FORMATS)}")
     try:
         from oprl_cli.config import check_experiments
 
         for name in envs:  # the whole experiments file is checked before anything is opened or written
-            check_experiments(name, experiments)
+            check_experiments(name, experiments, overrides)
         tracker = _tracker(tracking_uri)
         for name in envs:
             newest = latest_sweep(tracker, name)
             chosen = budget or (newest.data.tags.get("budget", "quick") if newest else "quick")
-            target = out / name
-            ts = BUILDERS[name](tracker, chosen, target, experiments)
+            target = out / folder(name, overrides)
+            ts = builder(name, overrides)(tracker, chosen, target, experiments)
             for title, frame in ts.tables.values():
                 console.print(_rich_table(title, frame))
             for note in ts.notes:

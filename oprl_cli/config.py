@@ -23,6 +23,7 @@ from typing import Any
 import tomli_w
 
 from envs.doom.scenario import Scenario
+from envs.mo import is_mo
 
 
 class ConfigError(ValueError):
@@ -36,9 +37,11 @@ class ConfigError(ValueError):
 
 HASH_VERSION = 1
 """Part of every config hash (see RunConfig.config_hash)."""
-_OPERATIONAL = ("checkpoint.",)
+_OPERATIONAL = ("checkpoint.", "torch_threads")
 """Settings that change how a run is executed, not what it computes: left out of the config hash."""
 ENV_NAMES = ("delivery", "doom")
+"""oprl's own envs; besides them, `mo:<gymnasium id>` names any MO-Gymnasium-style env (envs/mo.py)."""
+ENV_CHOICES = "delivery, doom, mo:<gymnasium id>"
 SCHEME_NAMES = ("main", "fixed", "dynamic", "oprl")
 LEARNER_NAMES = ("dqn", "a2c")
 DYNAMIC_RULES = ("eq10", "eq11", "eq12")
@@ -98,6 +101,19 @@ class DoomConfig:
 
     def validate(self, path: str) -> None:
         _require(8 <= self.screen_size <= 480, f"{path}.screen_size", f"must be in 8..480, got {self.screen_size}")
+
+
+@dataclass(frozen=True)
+class MOConfig:
+    """Settings of an `mo:<gymnasium id>` env (`envs/mo.py`)."""
+
+    main: str = "0"
+    """The main objective: a name the env declares (else obj0..objN) or an index; the others are auxiliaries."""
+    max_episode_steps: int = 0
+    """Time limit (0 = the env's registered one, or 1,000 when it has none)."""
+
+    def validate(self, path: str) -> None:
+        _require(self.max_episode_steps >= 0, f"{path}.max_episode_steps", "must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -293,6 +309,8 @@ class RunConfig:
     """Settings of the charging & delivery game (env `delivery`)."""
     doom: DoomConfig = field(default_factory=DoomConfig)
     """Settings of the Doom scenario (env `doom`)."""
+    mo: MOConfig = field(default_factory=MOConfig)
+    """Settings of an MO-Gymnasium env (env `mo:<gymnasium id>`)."""
     scheme: SchemeConfig = field(default_factory=SchemeConfig)
     """The reward scheme."""
     learner: str = "dqn"
@@ -314,7 +332,10 @@ class RunConfig:
     eval_episodes: int = 1
     """Greedy evaluation episodes at the end of training (the delivery game is deterministic)."""
     torch_threads: int = 1
-    """torch intra-op threads; one keeps parallel runs from fighting over cores."""
+    """torch intra-op threads of the learner (operational: not in the config hash). Sweeps cap it at the
+    CPUs each child has (one when children run in parallel). Doom sets 2: the update runs while the env
+    workers wait, so a second thread is free then (issue 8: 1,244 -> 1,621 env steps/s with GOMP_SPINCOUNT
+    lowered in oprl_cli/__init__.py)."""
     log_interval: int = 1_000
     """Env steps between logged learner metrics (loss, epsilon, env steps per second)."""
     budget: str = "quick"
@@ -325,7 +346,7 @@ class RunConfig:
     """Checkpoint schedule (operational: excluded from the config hash)."""
 
     def validate(self) -> None:
-        _require(self.env in ENV_NAMES, "env", f"unknown env {self.env!r}; allowed: {', '.join(ENV_NAMES)}")
+        _require(self.env in ENV_NAMES or is_mo(self.env), "env", f"unknown env {self.env!r}; allowed: {ENV_CHOICES}")
         _require(
             self.learner in LEARNER_NAMES,
             "learner",
@@ -344,6 +365,7 @@ class RunConfig:
         )
         self.delivery.validate("delivery")
         self.doom.validate("doom")
+        self.mo.validate("mo")
         self.a2c.validate("a2c")
         self.scheme.validate("scheme")
         self.dqn.validate("dqn")
@@ -555,8 +577,8 @@ def load_experiments(path: Path) -> dict[str, EnvExperiments]:
         raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
     out: dict[str, EnvExperiments] = {}
     for env, table in data.items():
-        if env not in ENV_NAMES:
-            raise ConfigError(f"{path}: unknown environment table {env!r}; allowed: {', '.join(ENV_NAMES)}")
+        if env not in ENV_NAMES and not is_mo(env):
+            raise ConfigError(f"{path}: unknown environment table {env!r}; allowed: {ENV_CHOICES}")
         for key in table:
             if key not in _ENV_KEYS:
                 raise _unknown_key(f"{env}.{key}", [f"{env}.{k}" for k in _ENV_KEYS], f"{path}: ")
@@ -596,13 +618,52 @@ def load_experiments(path: Path) -> dict[str, EnvExperiments]:
 
 
 def _env_experiments(env: str, experiments: Path | None) -> EnvExperiments:
-    if env not in ENV_NAMES:
-        raise ConfigError(f"unknown env {env!r}; allowed: {', '.join(ENV_NAMES)}")
+    if env not in ENV_NAMES and not is_mo(env):
+        raise ConfigError(f"unknown env {env!r}; allowed: {ENV_CHOICES}")
     path = experiments or default_experiments_path()
     found = load_experiments(path).get(env)
+    if is_mo(env):  # the built-in default grid, under whatever the env's own table sets
+        default = mo_default_experiments(env)
+        if found is None:
+            return default
+        return dataclasses.replace(
+            found,
+            defaults={**default.defaults, **found.defaults},
+            budgets={**default.budgets, **found.budgets},
+            grids=found.grids or default.grids,
+        )
     if found is None:
         raise ConfigError(f"{path}: no [{env}] table")
     return found
+
+
+MO_DEFAULTS = Path("<oprl's default grid for mo: envs>")
+"""The `source` of the built-in experiments of an `mo:` env that has no table in experiments.toml."""
+
+
+def mo_default_experiments(env: str) -> EnvExperiments:
+    """The default comparison for an MO-Gymnasium env (issue 9): main objective only with the paper's gamma
+    sweep (Sec. VI-B.2), equal fixed weights (Sec. VI-B.3), and OP-RL with a smaller buffer (M = 100,
+    K = 50: these envs' episodes are short, and the quick budget should see several WeightUpdate phases)."""
+    from oprl_cli.registry import mo_probe
+
+    dim = mo_probe(env).reward_dim
+    equal = tuple(round(1.0 / dim, 6) for _ in range(dim))
+    return EnvExperiments(
+        env,
+        MO_DEFAULTS,
+        (0, 1, 2),
+        {"scheme.oprl.capacity": 100, "scheme.oprl.retain": 50},
+        {
+            "quick": {"total_steps": 30_000, "dqn.exploration_fraction": 0.5},
+            "medium": {"total_steps": 200_000},
+        },
+        {
+            "main": Grid("main", "main", {}, {"gamma": [0.9, 0.95, 0.99]}),
+            "fixed": Grid("fixed", "fixed", {"scheme.weights": equal}, {}),
+            "oprl": Grid("oprl", "oprl", {}, {}),
+        },
+    )
 
 
 def _resolve(exp: EnvExperiments, budget: str, layers: list[tuple[dict[str, Any], str]]) -> RunConfig:
@@ -613,6 +674,10 @@ def _resolve(exp: EnvExperiments, budget: str, layers: list[tuple[dict[str, Any]
         (exp.defaults, f"{exp.source}: [{exp.env}.defaults] "),
         (exp.budgets[budget], f"{exp.source}: [{exp.env}.budgets.{budget}] "),
     ]
+    if is_mo(exp.env):  # the learner and its env count follow the spaces, below every other layer
+        from oprl_cli.registry import mo_auto_settings
+
+        base.insert(0, (mo_auto_settings(exp.env), f"{exp.env} (chosen from its spaces): "))
     data: dict[str, Any] = {"env": exp.env, "budget": budget}
     for layer, source in base + layers:
         nested = nest(layer)
@@ -650,12 +715,14 @@ def expand(
     seeds: int | None = None,
     only: list[str] | None = None,
     experiments: Path | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> list[tuple[str, RunConfig]]:
     """Every (grid name, config) of the env's grids x settings x seeds, validated up front.
 
     Args:
         seeds: use seeds 0..seeds-1 instead of the file's seed list.
         only: names of the grids to run (default: all).
+        overrides: settings applied to every child, above the grids (the CLI's `--main`).
     """
     exp = _env_experiments(env, experiments)
     if not exp.grids:
@@ -675,17 +742,17 @@ def expand(
             for seed in seed_list:
                 layer = {**grid.set, "scheme.name": grid.scheme, **point, "seed": seed}
                 try:
-                    children.append((name, _resolve(exp, budget, [(layer, source)])))
+                    children.append((name, _resolve(exp, budget, [(layer, source), (overrides or {}, "")])))
                 except ConfigError as exc:
                     text = str(exc)
                     raise ConfigError(text if text.startswith(str(exp.source)) else source + text) from None
     return children
 
 
-def check_experiments(env: str, experiments: Path | None = None) -> None:
+def check_experiments(env: str, experiments: Path | None = None, overrides: dict[str, Any] | None = None) -> None:
     """Validate every grid of `env` under every budget (what `oprl table` may read), raising ConfigError."""
     for budget in _env_experiments(env, experiments).budgets:
-        expand(env, budget, experiments=experiments)
+        expand(env, budget, experiments=experiments, overrides=overrides)
 
 
 def from_toml(text: str) -> RunConfig:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -10,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 
 import envs  # noqa: F401  (registers the oprl/* ids, also in spawned workers)
+from envs import mo
 
 if TYPE_CHECKING:
     from oprl_cli.config import RunConfig
@@ -42,21 +44,56 @@ class EnvInfo(NamedTuple):
     feature_names: tuple[str, ...]
 
 
+def settings_field(env: str) -> str:
+    """The RunConfig field holding `env`'s constructor settings."""
+    return "mo" if mo.is_mo(env) else ENV_SPECS[env].settings_field
+
+
 def make_env(cfg: RunConfig, render_mode: str | None = None) -> gym.Env:
     """Build `cfg.env` with its constructor settings from `cfg`."""
-    spec = ENV_SPECS[cfg.env]
-    kwargs = dataclasses.asdict(getattr(cfg, spec.settings_field))
+    kwargs = dataclasses.asdict(getattr(cfg, settings_field(cfg.env)))
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
+    if mo.is_mo(cfg.env):
+        return mo.make(cfg.env, **kwargs)
     # The passive checker expects scalar rewards; ours are vectors (MO-Gymnasium convention).
-    return gym.make(spec.gym_id, disable_env_checker=True, **kwargs)
+    return gym.make(ENV_SPECS[cfg.env].gym_id, disable_env_checker=True, **kwargs)
+
+
+def _attr(env: gym.Env, name: str, default: Any) -> Any:
+    """An attribute of the outermost wrapper that has it, else of the base env (Gymnasium 1.x wrappers do
+    not forward attribute access)."""
+    try:
+        return env.get_wrapper_attr(name)
+    except AttributeError:
+        return default
 
 
 def env_info(env: gym.Env) -> EnvInfo:
-    base = env.unwrapped
-    dim = int(base.reward_dim)
-    names = tuple(getattr(base, "objective_names", None) or (f"obj{i}" for i in range(dim)))
-    return EnvInfo(env.observation_space, env.action_space, dim, names, tuple(getattr(base, "feature_names", ())))
+    dim = int(_attr(env, "reward_dim", 0))
+    names = tuple(_attr(env, "objective_names", None) or (f"obj{i}" for i in range(dim)))
+    features = tuple(_attr(env, "feature_names", ()))
+    return EnvInfo(env.observation_space, env.action_space, dim, names, features)
+
+
+@functools.lru_cache(maxsize=32)
+def mo_probe(env: str) -> EnvInfo:
+    """Build `mo:<id>` once with default settings and read its spaces (ConfigError when it cannot be built)."""
+    from oprl_cli.config import RunConfig
+
+    built = _make_checked(RunConfig(env=env))
+    info = env_info(built)
+    built.close()
+    return info
+
+
+def mo_auto_settings(env: str) -> dict[str, Any]:
+    """The learner an `mo:` env's spaces call for (Sec. VI: DQN on vector states, A2C on screens): DQN for a
+    flat vector observation, A2C with 8 envs for images or Dicts (check_config refuses what neither handles)."""
+    space = mo_probe(env).observation_space
+    if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+        return {"learner": "dqn", "eval_episodes": 5}
+    return {"learner": "a2c", "n_envs": 8, "eval_episodes": 5}
 
 
 def feature(obs: Any, info: EnvInfo, name: str) -> Any:
@@ -67,23 +104,51 @@ def feature(obs: Any, info: EnvInfo, name: str) -> Any:
     return vec[..., info.feature_names.index(name)]
 
 
-def check_config(cfg: RunConfig) -> EnvInfo:
-    """Checks that need the environment itself: it builds, and fixed weights match its objectives."""
+def _make_checked(cfg: RunConfig) -> gym.Env:
+    """make_env, with every way it can fail turned into one ConfigError line."""
     from oprl_cli.config import ConfigError
 
     try:
-        env = make_env(cfg)
+        return make_env(cfg)
+    except gym.error.Error as exc:  # an unknown or unregistered id (NameNotFound, VersionNotFound, ...)
+        raise ConfigError(f"env {cfg.env!r}: {str(exc).strip().splitlines()[0]}") from None
+    except mo.NotMultiObjective as exc:
+        raise ConfigError(f"env {cfg.env!r}: {exc}") from None
     except ValueError as exc:
-        raise ConfigError(f"{ENV_SPECS[cfg.env].settings_field}: {exc}") from None
-    except ImportError as exc:  # e.g. ViZDoom not installed (or its shared library not loadable)
+        raise ConfigError(f"{settings_field(cfg.env)}: {exc}") from None
+    except ImportError as exc:
+        if mo.is_mo(cfg.env) and getattr(exc, "name", "") == "mo_gymnasium":
+            raise ConfigError(
+                f"env {cfg.env!r} needs MO-Gymnasium, an optional extra: pip install -e '.[mo]' "
+                "(or pip install mo-gymnasium)"
+            ) from None
+        # e.g. ViZDoom not installed (or its shared library not loadable)
         raise ConfigError(
             f"env {cfg.env!r} cannot be imported ({exc}); install the project's dependencies: pip install -e ."
         ) from None
     except Exception as exc:  # the engine failed to start (ViZDoom raises its own exception types)
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise ConfigError(f"env {cfg.env!r} failed to start: {type(exc).__name__}: {message}") from None
+
+
+def check_config(cfg: RunConfig) -> EnvInfo:
+    """Checks that need the environment itself: it builds, and fixed weights match its objectives."""
+    from oprl_cli.config import ConfigError
+
+    env = _make_checked(cfg)
     info = env_info(env)
     env.close()
+    if not isinstance(info.action_space, gym.spaces.Discrete):
+        raise ConfigError(
+            f"env {cfg.env!r} has a {type(info.action_space).__name__} action space {info.action_space}; oprl's "
+            "learners (DQN, A2C) need Discrete actions: continuous actions are not supported yet"
+        )
+    from oprl_cli.learners.networks import obs_encoder
+
+    try:
+        obs_encoder(info.observation_space, cfg.a2c.cnn)
+    except ValueError as exc:
+        raise ConfigError(f"env {cfg.env!r}: {exc}") from None
     if cfg.scheme.name == "fixed":
         check_weights(cfg.scheme.weights, info)
     if cfg.scheme.name == "dynamic":

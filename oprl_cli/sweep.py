@@ -11,6 +11,7 @@ a local Ray runtime or a cluster; not Ray Tune, so the parent/child runs and the
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import multiprocessing as mp
 import multiprocessing.connection as mp_connection
@@ -57,6 +58,8 @@ def usable_cores() -> int:
 def run_child(payload: dict[str, Any], events: Any) -> ChildResult:
     """Run one child in a worker process (a top-level function, so spawn can pickle it)."""
     cfg = from_toml(payload["config"])
+    # torch threads are operational (not in the config hash): never more than the CPUs this child has
+    cfg = dataclasses.replace(cfg, torch_threads=min(cfg.torch_threads, max(1, int(payload.get("cpus", 1)))))
     name = cfg.run_name
     # several children share this machine: pinning their env workers would stack them on the first cores
     os.environ["OPRL_PIN_ENV_WORKERS"] = "1" if payload.get("pin", False) else "0"
@@ -173,7 +176,8 @@ class LocalBackend:
         ctx = mp.get_context("spawn")
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         pin = self.workers == 1  # one child at a time owns the machine's cores
-        queue = [{**p, "pin": pin} for p in payloads]
+        cpus = max(1, usable_cores() // self.workers)
+        queue = [{**p, "pin": pin, "cpus": cpus} for p in payloads]
         slots: list[_Slot] = []
         try:
             yield from self._loop(ctx, queue, slots, on_event)
@@ -311,10 +315,7 @@ class _RayEvents:
 
 
 def _ray_child(payload: dict[str, Any], actor: Any) -> ChildResult:
-    """A Ray task: one child run, with as many torch threads as CPUs reserved for it."""
-    import torch
-
-    torch.set_num_threads(max(1, int(payload.get("cpus", 1))))
+    """A Ray task: one child run, with at most as many torch threads as CPUs reserved for it."""
     return run_child(payload, _RayEvents(actor))
 
 

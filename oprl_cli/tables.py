@@ -24,7 +24,7 @@ from scipy import stats
 
 from oprl_cli import paper
 from oprl_cli.config import RunConfig, expand, from_toml
-from oprl_cli.registry import make_env
+from oprl_cli.registry import env_info, make_env
 from oprl_cli.runner import experiment_name
 from oprl_cli.tracking import Tracker
 
@@ -144,13 +144,19 @@ class Collected:
         return [c for (g, _), c in self.cells.items() if g == grid]
 
 
-def collect(tracker: Tracker, env: str, budget: str, experiments: Path | None = None) -> Collected:
+def collect(
+    tracker: Tracker,
+    env: str,
+    budget: str,
+    experiments: Path | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> Collected:
     """Match the env's expanded grids against the FINISHED runs (the newest run per config hash)."""
     runs = runs_frame(tracker, env, budget)
     if len(runs):
         runs = runs.sort_values("start_time").drop_duplicates("config_hash", keep="last")
     cells: dict[tuple[str, str], Cell] = {}
-    for grid, cfg in expand(env, budget, experiments=experiments):
+    for grid, cfg in expand(env, budget, experiments=experiments, overrides=overrides):
         key = (grid, cfg.setting)
         cell = cells.setdefault(key, Cell(grid, cfg.setting, [], runs.iloc[0:0]))
         cell.configs.append(cfg)
@@ -419,6 +425,8 @@ class TableSet:
     """file name -> caption"""
     notes: list[str]
     provenance: dict[str, str]
+    flags: str = ""
+    """Extra flags of the regenerating command (`--main` of an mo: env)."""
 
 
 def latest_sweep(tracker: Tracker, env: str, budget: str | None = None) -> Any | None:
@@ -630,7 +638,94 @@ def doom_tables(tracker: Tracker, budget: str, out: Path, experiments: Path | No
     return TableSet("doom", budget, tables, figures, col.notes, _provenance(tracker, col))
 
 
+# --- any MO-Gymnasium env (`mo:<id>`, issue 9): per-objective returns, OP-RL's weights, learning curves -----
+
+
+def mo_baselines(col: Collected, objectives: Sequence[str]) -> pd.DataFrame:
+    """Every grid's settings: the greedy evaluation return of each objective (main first), mean ± 95% CI
+    over seeds, the episode length and the training wall time."""
+    rows = []
+    for cell in col.cells.values():
+        row = {"scheme": cell.grid, "setting": cell.setting, "seeds": f"{len(cell.runs)}/{len(cell.configs)}"}
+        row.update(
+            {f"{name}{' (main)' if i == 0 else ''}": fmt_ci(cell.values(name)) for i, name in enumerate(objectives)}
+        )
+        row["ep_len"] = fmt_ci(cell.values("ep_len"))
+        row["train wall s"] = fmt_ci(cell.runs["wall_s"].dropna().tolist() if len(cell.runs) else [])
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def mo_weights(tracker: Tracker, col: Collected, objectives: Sequence[str]) -> pd.DataFrame:
+    """OP-RL's learned weights along its greedy evaluation episodes: per run, the mean weight of each
+    objective over all steps and over the steps where that objective was rewarded ("how much, and where")."""
+    rows = []
+    for cell in col.grid("oprl"):
+        for run in cell.runs.sort_values("seed").itertuples():
+            trace = pd.read_csv(io.StringIO(tracker.download_text(run.run_id, "eval_trace.csv")))
+            row: dict[str, Any] = {"run": run.run_name, "steps": len(trace)}
+            for name in objectives:
+                hit = trace[trace[f"r_{name}"] != 0]
+                row[f"w_{name} (all steps)"] = round(float(trace[f"w_{name}"].mean()), 3)
+                row[f"w_{name} (rewarded steps)"] = round(float(hit[f"w_{name}"].mean()), 3) if len(hit) else MISSING
+            rows.append(row)
+    return pd.DataFrame(rows) if rows else pd.DataFrame({"run": [MISSING]})
+
+
+def mo_tables(
+    tracker: Tracker,
+    budget: str,
+    out: Path,
+    experiments: Path | None = None,
+    env: str = "",
+    overrides: dict[str, Any] | None = None,
+) -> TableSet:
+    col = collect(tracker, env, budget, experiments, overrides)
+    cfg = next(iter(col.cells.values())).configs[0]
+    objectives = env_info(make_env(cfg)).objective_names
+    tables = {
+        "baselines": (
+            f"{env}: main objective {objectives[0]} only (gamma sweep), equal fixed weights, OP-RL "
+            "(greedy evaluation return per objective, mean ± 95% CI over seeds)",
+            mo_baselines(col, objectives),
+        ),
+        "weights": (
+            "OP-RL's learned weights w(s, a) along its greedy evaluation episodes (mean per objective)",
+            mo_weights(tracker, col, objectives),
+        ),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    plot_curves(
+        learning_curves(tracker, list(col.cells.values()), f"rollout/{objectives[0]}"),
+        f"{env}: training return of the main objective {objectives[0]}",
+        f"{objectives[0]} per episode (training)",
+        out / "curves.png",
+    )
+    figures = {"curves.png": f"training {objectives[0]} per episode, every setting (mean and 95% CI band over seeds)"}
+    main = (overrides or {}).get("mo.main")
+    flags = f" --main {main}" if main is not None else ""
+    return TableSet(env, budget, tables, figures, col.notes, _provenance(tracker, col), flags)
+
+
 BUILDERS = {"delivery": delivery_tables, "doom": doom_tables}
+
+
+def builder(env: str, overrides: dict[str, Any] | None = None):
+    """The table builder of `env`: the paper's for delivery and doom, the generic one for `mo:` envs."""
+    import functools
+
+    from envs.mo import is_mo
+
+    if is_mo(env):
+        return functools.partial(mo_tables, env=env, overrides=overrides)
+    return BUILDERS.get(env)
+
+
+def folder(env: str, overrides: dict[str, Any] | None = None) -> str:
+    """Where `env`'s tables go under the results folder (no ':' in paths; the main objective when chosen)."""
+    name = env.replace(":", "-")
+    main = (overrides or {}).get("mo.main")
+    return f"{name}-main-{main}" if main not in (None, "0") else name
 
 
 def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
@@ -644,7 +739,7 @@ def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
     lines = [
         f"# {ts.env}: tables and figures ({ts.budget} budget)",
         "",
-        f"Regenerate: `oprl table --env {ts.env} --budget {ts.budget} --format {fmt} --out {out.parent} --tracking-uri {ts.provenance['tracking store']}`",
+        f"Regenerate: `oprl table --env {ts.env}{ts.flags} --budget {ts.budget} --format {fmt} --out {out.parent} --tracking-uri {ts.provenance['tracking store']}`",
         "",
         "## Provenance",
         "",

@@ -358,7 +358,10 @@ def evaluate(
                     batch = obs_util.to_tensor(obs_util.stack([obs]))
                     w = scheme.weights(batch, torch.tensor([action]))[0].numpy()
                 next_obs, reward, term, trunc, next_state = env.step(action)
-                row = {"episode": episode, "step": t, **_scalars(state), "action": action}
+                described = _scalars(state)
+                if not described and isinstance(obs, np.ndarray) and obs.ndim == 1:  # e.g. an mo: env
+                    described = {f"obs{i}": v.item() for i, v in enumerate(obs)}
+                row = {"episode": episode, "step": t, **described, "action": action}
                 row.update({f"w_{n}": float(v) for n, v in zip(names, w, strict=True)})
                 row.update({f"r_{n}": float(v) for n, v in zip(names, reward, strict=True)})
                 rows.append(row)

@@ -62,14 +62,95 @@ class ScreenAndFeatures(nn.Module):
         return torch.cat([self.fc(self.conv(screen)), self.features(obs["features"].float())], dim=-1)
 
 
+def image_layout(space: spaces.Box) -> str | None:
+    """ "hw", "chw" or "hwc" for an image Box (2-D, or 3-D with at most 4 channels on one side), else None."""
+    shape = space.shape
+    if len(shape) == 2:
+        return "hw"
+    if len(shape) == 3 and shape[0] <= 4 < shape[-1]:
+        return "chw"
+    if len(shape) == 3 and shape[-1] <= 4 < shape[0]:
+        return "hwc"
+    return None
+
+
+MIN_IMAGE_SIDE = {"small": 20, "nature": 36}
+"""The smallest image side each screen encoder's strided convolutions accept."""
+
+
+class ImageEncoder(nn.Module):
+    """An image Box observation (H, W), (C, H, W) or (H, W, C) -> [0, 1] -> CNN -> `out_dim` units.
+    uint8 images are divided by 255; other dtypes are scaled by the space's finite bounds."""
+
+    def __init__(self, space: spaces.Box, cnn: str = "small", out_dim: int = 256):
+        super().__init__()
+        self.layout = image_layout(space)
+        if self.layout is None:
+            raise ValueError(f"observation shape {space.shape} is not an image (H, W), (C, H, W) or (H, W, C)")
+        shape = space.shape
+        channels, height, width = {
+            "hw": (1, *shape),
+            "chw": shape,
+            "hwc": (shape[2], shape[0], shape[1]),
+        }[self.layout]
+        if min(height, width) < MIN_IMAGE_SIDE.get(cnn, 0):
+            raise ValueError(
+                f"image observations of {height}x{width} are too small for the {cnn!r} CNN "
+                f"(it needs sides >= {MIN_IMAGE_SIDE[cnn]})"
+            )
+        low, high = np.min(space.low), np.max(space.high)
+        if space.dtype == np.uint8 or not np.isfinite([low, high]).all():
+            low, high = (0.0, 255.0) if space.dtype == np.uint8 else (0.0, 1.0)
+        self.offset, self.scale = float(low), 1.0 / max(float(high - low), 1e-6)
+        self.conv = conv_stack(channels, cnn)
+        with torch.no_grad():
+            flat = self.conv(torch.zeros(1, channels, height, width)).shape[1]
+        self.fc = nn.Sequential(nn.Linear(flat, out_dim), nn.ReLU())
+        self.out_dim = out_dim
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = (obs.float() - self.offset) * self.scale
+        if self.layout == "hw":
+            x = x.unsqueeze(1)
+        elif self.layout == "hwc":
+            x = x.permute(0, 3, 1, 2)
+        return self.fc(self.conv(x))
+
+
+class DictEncoder(nn.Module):
+    """A Dict observation: each entry encoded by the encoder its own space calls for (flat Box -> scaler,
+    image Box -> CNN), outputs concatenated in key order."""
+
+    def __init__(self, space: spaces.Dict, cnn: str = "small"):
+        super().__init__()
+        self.keys = sorted(space.spaces)
+        encoders = {key: obs_encoder(space[key], cnn) for key in self.keys}
+        self.encoders = nn.ModuleDict({key: enc for key, (enc, _) in encoders.items()})
+        self.out_dim = sum(dim for _, dim in encoders.values())
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.cat([self.encoders[key](obs[key].float()) for key in self.keys], dim=-1)
+
+
 def obs_encoder(space: spaces.Space, cnn: str = "small") -> tuple[nn.Module, int]:
-    """Preprocessing chosen from the observation space; returns (module, output size)."""
+    """Preprocessing chosen from the observation space, never from the env's name; returns (module, output
+    size). Flat Box -> BoxScaler; image Box -> ImageEncoder (CNN); Dict -> one encoder per entry (Doom's
+    {"screen", "features"} keeps its own module, ScreenAndFeatures)."""
     if isinstance(space, spaces.Box) and len(space.shape) == 1:
         return BoxScaler(space), int(space.shape[0])
+    if isinstance(space, spaces.Box) and image_layout(space) is not None:
+        encoder = ImageEncoder(space, cnn)
+        return encoder, encoder.out_dim
     if isinstance(space, spaces.Dict) and set(space.spaces) == {"screen", "features"}:
         encoder = ScreenAndFeatures(space, cnn)
         return encoder, encoder.out_dim
-    raise ValueError(f"no encoder for observation space {space}; flat Box or Dict(screen, features) are supported")
+    if isinstance(space, spaces.Dict) and all(isinstance(s, spaces.Box) for s in space.spaces.values()):
+        dict_encoder = DictEncoder(space, cnn)
+        return dict_encoder, dict_encoder.out_dim
+    raise ValueError(
+        f"no encoder for observation space {space}; supported: a flat Box (vector), an image Box "
+        "(H, W), (C, H, W) or (H, W, C), or a Dict of those"
+    )
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
