@@ -641,15 +641,25 @@ def doom_tables(tracker: Tracker, budget: str, out: Path, experiments: Path | No
 # --- any MO-Gymnasium env (`mo:<id>`, issue 9): per-objective returns, OP-RL's weights, learning curves -----
 
 
-def mo_baselines(col: Collected, objectives: Sequence[str]) -> pd.DataFrame:
+def _last_episodes(tracker: Tracker, run_id: str, metric: str, n: int = 20) -> float:
+    """Mean of a run's last `n` training-episode values of `metric` (nan when it logged none)."""
+    values = [value for _, value in tracker.metric_history(run_id, metric)][-n:]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def mo_baselines(tracker: Tracker, col: Collected, objectives: Sequence[str]) -> pd.DataFrame:
     """Every grid's settings: the greedy evaluation return of each objective (main first), mean ± 95% CI
-    over seeds, the episode length and the training wall time."""
+    over seeds, the main objective's return over the last 20 TRAINING episodes (epsilon-greedy: a greedy
+    policy can loop where the exploring one does not), the episode length and the training wall time."""
     rows = []
+    main = objectives[0]
     for cell in col.cells.values():
         row = {"scheme": cell.grid, "setting": cell.setting, "seeds": f"{len(cell.runs)}/{len(cell.configs)}"}
         row.update(
             {f"{name}{' (main)' if i == 0 else ''}": fmt_ci(cell.values(name)) for i, name in enumerate(objectives)}
         )
+        train = [_last_episodes(tracker, run_id, f"rollout/{main}") for run_id in cell.runs["run_id"]]
+        row[f"{main}, last 20 training episodes"] = fmt_ci([v for v in train if not math.isnan(v)])
         row["ep_len"] = fmt_ci(cell.values("ep_len"))
         row["train wall s"] = fmt_ci(cell.runs["wall_s"].dropna().tolist() if len(cell.runs) else [])
         rows.append(row)
@@ -687,7 +697,7 @@ def mo_tables(
         "baselines": (
             f"{env}: main objective {objectives[0]} only (gamma sweep), equal fixed weights, OP-RL "
             "(greedy evaluation return per objective, mean ± 95% CI over seeds)",
-            mo_baselines(col, objectives),
+            mo_baselines(tracker, col, objectives),
         ),
         "weights": (
             "OP-RL's learned weights w(s, a) along its greedy evaluation episodes (mean per objective)",
