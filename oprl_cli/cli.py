@@ -380,21 +380,18 @@ def runs(
     tracking_uri: TrackingUri = None,
 ) -> None:
     """List finished runs with their greedy evaluation, read from MLflow (never trains)."""
-    from envs.mo import is_mo
-    from oprl_cli.config import ENV_CHOICES, ENV_NAMES
+    from oprl_cli.config import ENV_CHOICES, known_env
+    from oprl_cli.registry import probe
     from oprl_cli.tables import runs_frame, summary_frame
 
-    if env not in ENV_NAMES and not is_mo(env):
+    if not known_env(env):
         raise fail(f"unknown env {env!r}; allowed: {ENV_CHOICES}")
     tracker = _tracker(tracking_uri)
     frame = runs_frame(tracker, env, budget)
     if frame.empty:
         raise fail(f"no finished {env} runs{f' of budget {budget}' if budget else ''} in {tracker.uri}", 1)
-    from oprl_cli.config import RunConfig
-    from oprl_cli.registry import env_info, make_env, mo_probe
-
     try:
-        info = mo_probe(env) if is_mo(env) else env_info(make_env(RunConfig(env=env)))
+        info = probe(env)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     summary = summary_frame(frame, info.objective_names)

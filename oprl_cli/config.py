@@ -42,6 +42,13 @@ _OPERATIONAL = ("checkpoint.", "torch_threads")
 ENV_NAMES = ("delivery", "doom")
 """oprl's own envs; besides them, `mo:<gymnasium id>` names any MO-Gymnasium-style env (envs/mo.py)."""
 ENV_CHOICES = "delivery, doom, mo:<gymnasium id>"
+
+
+def known_env(env: str) -> bool:
+    """One of oprl's own envs, or `mo:<gymnasium id>`."""
+    return env in ENV_NAMES or is_mo(env)
+
+
 SCHEME_NAMES = ("main", "fixed", "dynamic", "oprl")
 LEARNER_NAMES = ("dqn", "a2c")
 DYNAMIC_RULES = ("eq10", "eq11", "eq12")
@@ -346,7 +353,7 @@ class RunConfig:
     """Checkpoint schedule (operational: excluded from the config hash)."""
 
     def validate(self) -> None:
-        _require(self.env in ENV_NAMES or is_mo(self.env), "env", f"unknown env {self.env!r}; allowed: {ENV_CHOICES}")
+        _require(known_env(self.env), "env", f"unknown env {self.env!r}; allowed: {ENV_CHOICES}")
         _require(
             self.learner in LEARNER_NAMES,
             "learner",
@@ -577,7 +584,7 @@ def load_experiments(path: Path) -> dict[str, EnvExperiments]:
         raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
     out: dict[str, EnvExperiments] = {}
     for env, table in data.items():
-        if env not in ENV_NAMES and not is_mo(env):
+        if not known_env(env):
             raise ConfigError(f"{path}: unknown environment table {env!r}; allowed: {ENV_CHOICES}")
         for key in table:
             if key not in _ENV_KEYS:
@@ -618,7 +625,7 @@ def load_experiments(path: Path) -> dict[str, EnvExperiments]:
 
 
 def _env_experiments(env: str, experiments: Path | None) -> EnvExperiments:
-    if env not in ENV_NAMES and not is_mo(env):
+    if not known_env(env):
         raise ConfigError(f"unknown env {env!r}; allowed: {ENV_CHOICES}")
     path = experiments or default_experiments_path()
     found = load_experiments(path).get(env)
@@ -645,9 +652,9 @@ def mo_default_experiments(env: str) -> EnvExperiments:
     """The default comparison for an MO-Gymnasium env (issue 9): main objective only with the paper's gamma
     sweep (Sec. VI-B.2), equal fixed weights (Sec. VI-B.3), and OP-RL with a smaller buffer (M = 100,
     K = 50: these envs' episodes are short, and the quick budget should see several WeightUpdate phases)."""
-    from oprl_cli.registry import mo_probe
+    from oprl_cli.registry import probe
 
-    dim = mo_probe(env).reward_dim
+    dim = probe(env).reward_dim
     equal = tuple(round(1.0 / dim, 6) for _ in range(dim))
     return EnvExperiments(
         env,

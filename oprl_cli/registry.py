@@ -77,8 +77,8 @@ def env_info(env: gym.Env) -> EnvInfo:
 
 
 @functools.lru_cache(maxsize=32)
-def mo_probe(env: str) -> EnvInfo:
-    """Build `mo:<id>` once with default settings and read its spaces (ConfigError when it cannot be built)."""
+def probe(env: str) -> EnvInfo:
+    """Build `env` once with default settings and read its spaces (ConfigError when it cannot be built)."""
     from oprl_cli.config import RunConfig
 
     built = _make_checked(RunConfig(env=env))
@@ -90,7 +90,7 @@ def mo_probe(env: str) -> EnvInfo:
 def mo_auto_settings(env: str) -> dict[str, Any]:
     """The learner an `mo:` env's spaces call for (Sec. VI: DQN on vector states, A2C on screens): DQN for a
     flat vector observation, A2C with 8 envs for images or Dicts (check_config refuses what neither handles)."""
-    space = mo_probe(env).observation_space
+    space = probe(env).observation_space
     if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
         return {"learner": "dqn", "eval_episodes": 5}
     return {"learner": "a2c", "n_envs": 8, "eval_episodes": 5}

@@ -9,6 +9,7 @@ labelled as the paper's.
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import io
 import math
 import warnings
@@ -22,6 +23,7 @@ import pandas as pd
 import torch
 from scipy import stats
 
+from envs.mo import is_mo
 from oprl_cli import paper
 from oprl_cli.config import RunConfig, expand, from_toml
 from oprl_cli.registry import env_info, make_env
@@ -722,10 +724,6 @@ BUILDERS = {"delivery": delivery_tables, "doom": doom_tables}
 
 def builder(env: str, overrides: dict[str, Any] | None = None):
     """The table builder of `env`: the paper's for delivery and doom, the generic one for `mo:` envs."""
-    import functools
-
-    from envs.mo import is_mo
-
     if is_mo(env):
         return functools.partial(mo_tables, env=env, overrides=overrides)
     return BUILDERS.get(env)
