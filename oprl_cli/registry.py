@@ -90,8 +90,9 @@ def probe(env: str) -> EnvInfo:
 def mo_auto_settings(env: str) -> dict[str, Any]:
     """The learner an `mo:` env's spaces call for (Sec. VI: DQN on vector states, A2C on screens): DQN for a
     flat vector observation, A2C with 8 envs for images or Dicts (check_config refuses what neither handles)."""
-    space = probe(env).observation_space
-    if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+    from oprl_cli.learners.networks import is_vector
+
+    if is_vector(probe(env).observation_space):
         return {"learner": "dqn", "eval_episodes": 5}
     return {"learner": "a2c", "n_envs": 8, "eval_episodes": 5}
 
@@ -143,7 +144,7 @@ def check_config(cfg: RunConfig) -> EnvInfo:
             f"env {cfg.env!r} has a {type(info.action_space).__name__} action space {info.action_space}; oprl's "
             "learners (DQN, A2C) need Discrete actions: continuous actions are not supported yet"
         )
-    from oprl_cli.learners.networks import obs_encoder
+    from oprl_cli.learners.networks import is_vector, obs_encoder
 
     try:
         obs_encoder(info.observation_space, cfg.a2c.cnn)
@@ -159,9 +160,7 @@ def check_config(cfg: RunConfig) -> EnvInfo:
                 f"scheme.rule: {cfg.scheme.rule} reads the feature(s) {', '.join(missing)}, which env {cfg.env!r} "
                 f"does not have (it has {', '.join(info.feature_names) or 'none'})"
             )
-    if cfg.learner == "dqn" and not (
-        isinstance(info.observation_space, gym.spaces.Box) and len(info.observation_space.shape) == 1
-    ):
+    if cfg.learner == "dqn" and not is_vector(info.observation_space):
         raise ConfigError(f"learner: dqn needs a flat vector observation; env {cfg.env!r} has images: use a2c")
     return info
 

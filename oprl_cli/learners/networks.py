@@ -62,6 +62,11 @@ class ScreenAndFeatures(nn.Module):
         return torch.cat([self.fc(self.conv(screen)), self.features(obs["features"].float())], dim=-1)
 
 
+def is_vector(space: spaces.Space) -> bool:
+    """A flat Box observation: what the MLP encoder (and so DQN's replay of float vectors) takes."""
+    return isinstance(space, spaces.Box) and len(space.shape) == 1
+
+
 def image_layout(space: spaces.Box) -> str | None:
     """ "hw", "chw" or "hwc" for an image Box (2-D, or 3-D with at most 4 channels on one side), else None."""
     shape = space.shape
@@ -136,7 +141,7 @@ def obs_encoder(space: spaces.Space, cnn: str = "small") -> tuple[nn.Module, int
     """Preprocessing chosen from the observation space, never from the env's name; returns (module, output
     size). Flat Box -> BoxScaler; image Box -> ImageEncoder (CNN); Dict -> one encoder per entry (Doom's
     {"screen", "features"} keeps its own module, ScreenAndFeatures)."""
-    if isinstance(space, spaces.Box) and len(space.shape) == 1:
+    if is_vector(space):
         return BoxScaler(space), int(space.shape[0])
     if isinstance(space, spaces.Box) and image_layout(space) is not None:
         encoder = ImageEncoder(space, cnn)
