@@ -1,20 +1,28 @@
 # `make run`: the main job on the embedded default: the paper's baseline sweep on charging & delivery
 # at the quick budget (local MLflow store under ./mlruns/), then its tables and figures in
 # results/quick/delivery/ (the committed results/delivery/ comes from the paper budget).
-# `make test`: lint and the test suite. Both set up .venv first.
+# `make test`: lint and the test suite. Both set up .venv first, from requirements.lock.
+# `make lock`: re-resolve requirements.lock from pyproject.toml (+ constraints.txt) after a dependency change.
+# `make fresh-clone-check`: clone HEAD into a temporary folder and run `make test` there from nothing.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+LOCK := requirements.lock
+# Where pip and uv find the CPU torch wheel that the lock pins (torch==2.13.0+cpu). On these machines
+# it lies in /opt/wheels; elsewhere pass PyTorch's CPU wheel index, e.g.
+#   make test TORCH_SOURCE='--extra-index-url <PyTorch CPU index>'
+TORCH_SOURCE ?= $(if $(wildcard /opt/wheels),--find-links /opt/wheels)
 
-.PHONY: run test lint clean
+.PHONY: run test lint lock fresh-clone-check clean
 
-$(STAMP): pyproject.toml constraints.txt
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	# torch first, pinned: a CPU wheel here; plain `torch` would pull a multi-GB CUDA build
-	$(BIN)/pip install -q -c constraints.txt torch==2.13.0
-	$(BIN)/pip install -q -c constraints.txt -e '.[dev,ray,mo]'
+# A new venv each time the lock changes (--clear: nothing left over from an earlier set), then exactly
+# the locked set with its hashes and no resolution (--no-deps), then oprl itself, built with the
+# locked setuptools (--no-build-isolation: an isolated build would fetch whatever setuptools is newest).
+$(STAMP): $(LOCK) pyproject.toml
+	$(PYTHON) -m venv --clear $(VENV)
+	$(BIN)/pip install -q --no-deps --require-hashes $(TORCH_SOURCE) -r $(LOCK)
+	$(BIN)/pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 run: $(STAMP)
@@ -28,6 +36,19 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check oprl_cli envs tests
 	$(BIN)/ruff format --check oprl_cli envs tests
+
+# Resolved for these machines (CPython 3.11, Linux x86_64, glibc 2.28+) with every extra, hashes of
+# every file of each pinned release. The venv is rebuilt from the new lock at the next make.
+lock: $(STAMP)
+	$(BIN)/uv pip compile pyproject.toml --extra dev --extra ray --extra mo -c constraints.txt \
+		$(TORCH_SOURCE) --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
+		--generate-hashes --custom-compile-command 'make lock' --quiet $(LOCK_FLAGS) -o $(LOCK)
+
+fresh-clone-check:
+	@dir=$$(mktemp -d /tmp/oprl-fresh.XXXXXX) && git clone -q . $$dir/oprl && cd $$dir/oprl && \
+		start=$$(date +%s) && $(MAKE) test; rc=$$?; \
+		echo "fresh-clone-check: make test in a fresh clone of $$(git rev-parse --short HEAD) exited $$rc after $$(( $$(date +%s) - start )) s"; \
+		if [ $$rc -eq 0 ]; then rm -rf $$dir; else echo "fresh-clone-check: kept $$dir/oprl"; fi; exit $$rc
 
 clean:
 	rm -rf $(VENV) mlruns

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import resource
 import socket
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,8 +45,13 @@ def _log_evaluation(handle: RunHandle, evaluation: EvalResult, step: int, trace_
 
 
 def process_identity() -> dict[str, str]:
-    """Tags that tell whether the process running a run is still alive: host, pid, pid start time."""
-    return {"host": socket.gethostname(), "pid": str(os.getpid()), "pid_start": _start_time(os.getpid())}
+    """Tags that tell whether the process running a run is still alive: host, pid, pid start time; in a
+    Ray task also the node that ran it (`ray_node_id`: several nodes may share one host)."""
+    tags = {"host": socket.gethostname(), "pid": str(os.getpid()), "pid_start": _start_time(os.getpid())}
+    ray = sys.modules.get("ray")  # never imported here: only a process that already runs Ray has it
+    if ray is not None and ray.is_initialized():
+        tags["ray_node_id"] = ray.get_runtime_context().get_node_id()
+    return tags
 
 
 def _start_time(pid: int) -> str:

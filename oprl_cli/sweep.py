@@ -11,6 +11,7 @@ a local Ray runtime or a cluster; not Ray Tune, so the parent/child runs and the
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import multiprocessing as mp
@@ -18,6 +19,8 @@ import multiprocessing.connection as mp_connection
 import os
 import signal
 import socket
+import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -275,7 +278,11 @@ class LocalBackend:
         return ChildResult(name, payload["grid"], "FAILED", error=f"child process died ({how}) before reporting")
 
 
-RAY_INSTALL_HINT = "--backend ray needs Ray, an optional extra: pip install -e '.[ray]' (or pip install 'ray>=2.9')"
+RAY_INSTALL_HINT = "--backend ray needs Ray, an optional extra: pip install -e '.[ray]' (or pip install 'ray>=2.52')"
+RAY_TOKEN_HINT = (
+    "put the head's token (`ray get-auth-token` on the head) in ~/.ray/auth_token, or in a file named by "
+    "RAY_AUTH_TOKEN_PATH, or set RAY_AUTH_TOKEN"
+)
 RAY_CONNECT_TIMEOUT_S = 5.0
 
 
@@ -285,6 +292,30 @@ def _import_ray() -> Any:
     except ImportError:
         raise ConfigError(RAY_INSTALL_HINT) from None
     return ray
+
+
+@contextlib.contextmanager
+def _native_stderr_dropped_on(error: type[BaseException]) -> Iterator[None]:
+    """Hold what native code writes to fd 2 inside the block and write it out afterwards, unless the block
+    raised `error`, which the caller turns into its one-line message: Ray's C++ GCS client logs a warning
+    line of its own before it raises AuthenticationError for a wrong token. Only for connecting to a running
+    cluster: processes started inside the block would inherit the held file as their stderr."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        dropped = False
+        try:
+            yield
+        except error:
+            dropped = True
+            raise
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if not dropped:
+                held.seek(0)
+                os.write(2, held.read())
 
 
 def _is_this_machine(host: str) -> bool:
@@ -349,10 +380,17 @@ class RayBackend:
                 ) from None
         start = time.perf_counter()
         options: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False}
-        if self.address:
-            ray.init(address=self.address, **options)
-        else:
-            ray.init(num_cpus=usable_cores(), include_dashboard=False, **options)
+        try:
+            if self.address:
+                with _native_stderr_dropped_on(ray.exceptions.AuthenticationError):
+                    ray.init(address=self.address, **options)
+            else:  # "local": a new runtime even where `ray start` left a cluster running on this machine;
+                # Ray makes and uses its own token (~/.ray/auth_token) if this machine has none
+                ray.init(address="local", num_cpus=usable_cores(), include_dashboard=False, **options)
+        except ray.exceptions.AuthenticationError as exc:  # token authentication (Ray >= 2.52)
+            reason = str(exc).split(". To connect")[0].strip()
+            where = f"--ray-address {self.address}" if self.address else "the local Ray runtime"
+            raise ConfigError(f"{where}: Ray token authentication failed ({reason}); {RAY_TOKEN_HINT}") from None
         self.startup_seconds = time.perf_counter() - start
         self.ray = ray
         nodes = [n for n in ray.nodes() if n.get("Alive")]

@@ -8,6 +8,7 @@ call per point costs ~5.6 ms here; batches are ~60x cheaper).
 
 from __future__ import annotations
 
+import base64
 import fcntl
 import io
 import logging
@@ -88,6 +89,24 @@ def check_server(uri: str, timeout: float = HEALTH_TIMEOUT_S) -> None:
         raise ConfigError(f"tracking server {uri} is unreachable ({reason}); start it or fix --tracking-uri") from None
     if body != "OK":
         raise ConfigError(f"tracking server {uri}: GET /health answered {body!r}, not an MLflow server's 'OK'")
+    # /health is open on an `mlflow server --app-name basic-auth`; the API is not: one request with the
+    # credentials MLflow's client will send tells a refusal apart before anything is written
+    probe = urllib.request.Request(uri.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1")
+    user, password = os.environ.get("MLFLOW_TRACKING_USERNAME"), os.environ.get("MLFLOW_TRACKING_PASSWORD")
+    if user and password:
+        probe.add_header("Authorization", "Basic " + base64.b64encode(f"{user}:{password}".encode()).decode())
+    elif token := os.environ.get("MLFLOW_TRACKING_TOKEN"):
+        probe.add_header("Authorization", f"Bearer {token}")
+    try:
+        urllib.request.urlopen(probe, timeout=timeout).close()
+    except urllib.error.HTTPError as exc:
+        if exc.code in (401, 403):
+            raise ConfigError(
+                f"tracking server {uri} refused oprl's credentials (HTTP {exc.code}); set MLFLOW_TRACKING_USERNAME "
+                "and MLFLOW_TRACKING_PASSWORD to a user of the server (mlflow server --app-name basic-auth)"
+            ) from None
+    except (urllib.error.URLError, OSError):
+        pass  # anything else is MLflow's client's to report
 
 
 def ui_command(uri: str) -> str:

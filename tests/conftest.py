@@ -44,13 +44,14 @@ def store(tmp_path, monkeypatch):
 
 
 def oprl_cli(*args, env=None, timeout=120):
-    """The real `oprl` entry point in a subprocess (exit code, stdout and stderr as a user sees them)."""
+    """The real `oprl` entry point in a subprocess (exit code, stdout and stderr as a user sees them);
+    `env` overrides this process's environment (a None value unsets the variable)."""
     return subprocess.run(
         [sys.executable, "-c", "from oprl_cli.cli import main; main()", *args],
         capture_output=True,
         text=True,
         cwd=ROOT,
-        env={**os.environ, **(env or {})},
+        env={k: v for k, v in {**os.environ, **(env or {})}.items() if v is not None},
         timeout=timeout,
     )
 
