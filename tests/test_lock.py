@@ -5,6 +5,7 @@ to pyproject.toml)."""
 
 import importlib.metadata
 import re
+import sysconfig
 import tomllib
 
 import pytest
@@ -24,8 +25,10 @@ def locked(text: str) -> dict[str, str]:
 
 
 def installed() -> dict[str, str]:
-    """Canonical name -> version of every distribution this interpreter sees."""
-    return {canonicalize_name(d.metadata["Name"]): d.version for d in importlib.metadata.distributions()}
+    """Canonical name -> version of every distribution installed in this environment's site-packages
+    (not copies vendored elsewhere on sys.path: `import ray` adds ray/thirdparty_files with psutil)."""
+    site = sorted({sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]})
+    return {canonicalize_name(d.metadata["Name"]): d.version for d in importlib.metadata.distributions(path=site)}
 
 
 def drift(pins: dict[str, str], present: dict[str, str]) -> list[str]:
