@@ -39,6 +39,12 @@ HASH_VERSION = 1
 """Part of every config hash (see RunConfig.config_hash)."""
 _OPERATIONAL = ("checkpoint.", "torch_threads")
 """Settings that change how a run is executed, not what it computes: left out of the config hash."""
+HASH_BASELINE: dict[str, Any] = json.loads(Path(__file__).with_name("hash_baseline.json").read_text())
+"""The value each setting is hashed against (RunConfig.config_hash): the dataclass defaults as they were
+when hashing began, plus every setting added since at the value that reproduces the behaviour before it.
+Never edit a value here: a default changed in the dataclasses then changes the hash of every run that
+takes the new default, while the runs made under the old one keep theirs. A new setting must be added
+here with its old-behaviour value (tests/test_config.py refuses a setting missing from this file)."""
 ENV_NAMES = ("delivery", "doom")
 """oprl's own envs; besides them, `mo:<gymnasium id>` names any MO-Gymnasium-style env (envs/mo.py)."""
 ENV_CHOICES = "delivery, doom, mo:<gymnasium id>"
@@ -400,17 +406,27 @@ class RunConfig:
 
     @property
     def config_hash(self) -> str:
-        """Identity of the resolved settings: a hash of the settings that differ from the dataclass
-        defaults (the budget label excluded), so adding a new setting with a default does not
-        change the hashes of existing runs. Bump HASH_VERSION when a default changes meaning."""
-        defaults = RunConfig().flat()
-        diff = {
-            k: v
-            for k, v in self.flat().items()
-            if k != "budget" and not k.startswith(_OPERATIONAL) and v != defaults.get(k)
-        }
-        diff["__version__"] = HASH_VERSION
-        return hashlib.sha256(json.dumps(diff, sort_keys=True).encode()).hexdigest()[:16]
+        """Identity of the resolved settings (see `settings_hash`)."""
+        return settings_hash(self.flat(), HASH_BASELINE)
+
+
+def _plain(value: Any) -> Any:
+    """The value as JSON gives it back (tuples become lists), to compare with the baseline file."""
+    return json.loads(json.dumps(value))
+
+
+def settings_hash(flat: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """A hash of the settings whose value differs from `baseline` (the budget label and operational
+    settings excluded; a setting missing from the baseline always counts). Against a fixed baseline,
+    not the current defaults: a changed default changes the hash of the runs it affects, and a new
+    setting at its old-behaviour value leaves existing hashes alone."""
+    diff = {
+        k: v
+        for k, v in flat.items()
+        if k != "budget" and not k.startswith(_OPERATIONAL) and (k not in baseline or _plain(v) != baseline[k])
+    }
+    diff["__version__"] = HASH_VERSION
+    return hashlib.sha256(json.dumps(diff, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -3,7 +3,16 @@
 import pytest
 from conftest import EXPERIMENTS
 
-from oprl_cli.config import ConfigError, RunConfig, from_toml, parse_set, resolve
+from oprl_cli.config import (
+    _OPERATIONAL,
+    HASH_BASELINE,
+    ConfigError,
+    RunConfig,
+    from_toml,
+    parse_set,
+    resolve,
+    settings_hash,
+)
 
 
 def test_budget_then_overrides_win():
@@ -103,3 +112,36 @@ def test_config_hash_ignores_settings_left_at_their_default():
     assert RunConfig(fail_at_step=0).config_hash == base.config_hash  # a field at its default adds nothing
     assert RunConfig(fail_at_step=5).config_hash != base.config_hash
     assert RunConfig(budget="paper").config_hash == base.config_hash  # the budget label is not identity
+
+
+def test_a_changed_default_changes_the_hash_of_every_run_it_affects():
+    """The trap of hashing against the current defaults: a default changed from 1,000 to 0 would give a
+    run under the new default the same hash as the runs made under the old one (a sweep would skip it)."""
+    baseline = {"dqn.learning_starts": 1000, "gamma": 0.95}
+    before = settings_hash({"dqn.learning_starts": 1000, "gamma": 0.95}, baseline)  # a run under the old default
+    after = settings_hash({"dqn.learning_starts": 0, "gamma": 0.95}, baseline)  # the same command, new default
+    assert after != before
+    # a run that set the old value explicitly is the old run
+    assert settings_hash({"dqn.learning_starts": 1000, "gamma": 0.95}, baseline) == before
+
+
+def test_a_new_setting_at_its_old_behaviour_value_leaves_every_hash_alone():
+    baseline = {"gamma": 0.95, "time_discount": False}  # the new setting, entered at its old behaviour
+    old_run = settings_hash({"gamma": 0.95}, baseline)  # made before the setting existed
+    assert settings_hash({"gamma": 0.95, "time_discount": False}, baseline) == old_run
+    assert settings_hash({"gamma": 0.95, "time_discount": True}, baseline) != old_run
+    # a setting nobody entered in the baseline always counts: forgetting it cannot hide a change
+    assert settings_hash({"gamma": 0.95, "forgotten": 0}, baseline) != old_run
+
+
+def test_every_hashed_setting_is_in_the_hash_baseline():
+    flat = {k: v for k, v in RunConfig().flat().items() if k != "budget" and not k.startswith(_OPERATIONAL)}
+    missing = sorted(set(flat) - set(HASH_BASELINE))
+    assert not missing, f"add {missing} to oprl_cli/hash_baseline.json at the value that reproduces the old behaviour"
+
+
+def test_hashes_of_the_runs_already_in_the_stores_are_kept():
+    """Known answers, computed before the fixed baseline replaced the live defaults: the committed
+    tables' runs are still found by their hashes."""
+    assert RunConfig().config_hash == "5f0d461e2be97373"
+    assert resolve("delivery", "paper", {}, EXPERIMENTS).config_hash == "25681296cc3e1ae2"
