@@ -66,6 +66,7 @@ class ChargingDeliveryEnv(gym.Env):
     metadata = {"render_modes": ["ansi"]}
     objective_names: tuple[str, ...] = ("deliveries", "charges")
     feature_names: tuple[str, ...] = ("cell", "battery", "package", "charges")
+    state_feature = "battery"  # what OP-RL's weights are shown against (Table II: charging at low battery)
 
     def __init__(
         self,

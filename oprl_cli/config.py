@@ -245,8 +245,25 @@ class OPRLConfig:
     equally); 0 keeps PyTorch's random init (about 1/d each). Not in the paper."""
     cnn: str = "small"
     """Screen encoder of the weight net on image observations (the policy's by default)."""
+    policy_waits: bool = True
+    """No PolicyUpdate before the first WeightUpdate: Algorithm 1 runs WeightUpdate (lines 9-12) before
+    PolicyUpdate (lines 13-16) in every iteration, so the policy never learns from an untrained net's
+    w ~ 1/d (False: the learner's own schedule from its first step, as before)."""
+    label_noise: float = 0.0
+    """eps of eq. (9) with a uniform response mixed in, P = (1 - eps) sigmoid + eps / 2 (Christiano et al.
+    2017 assume 0.1); 0 is the paper's eq. (9)."""
+    weight_decay: float = 0.0
+    """Adam's L2 weight decay on the weight net's parameters."""
+    refit: bool = False
+    """Re-initialise the weight net (and its optimiser) at every WeightUpdate instead of warm-starting."""
+    holdout: float = 0.0
+    """Share of the ordered pairs held out to stop each WeightUpdate early once their loss stops
+    improving (0: always `weight_updates` steps)."""
 
     def validate(self, path: str) -> None:
+        _require(0 <= self.label_noise < 1, f"{path}.label_noise", f"must be in [0, 1), got {self.label_noise}")
+        _require(self.weight_decay >= 0, f"{path}.weight_decay", f"must be >= 0, got {self.weight_decay}")
+        _require(0 <= self.holdout < 1, f"{path}.holdout", f"must be in [0, 1), got {self.holdout}")
         _require(
             self.initial_main_weight == 0 or 0 < self.initial_main_weight < 1,
             f"{path}.initial_main_weight",
@@ -405,9 +422,26 @@ class RunConfig:
         return flatten(self.to_dict())
 
     @property
+    def unused(self) -> tuple[str, ...]:
+        """Prefixes of the settings this run never reads (another scheme's, learner's or env's)."""
+        scheme = {
+            "oprl": ("scheme.oprl.",),
+            "fixed": ("scheme.weights",),
+            "dynamic": ("scheme.rule", "scheme.delta", "scheme.m"),
+        }
+        out = [p for name, prefixes in scheme.items() if name != self.scheme.name for p in prefixes]
+        out += [f"{learner}." for learner in ("dqn", "a2c") if learner != self.learner]
+        env = "mo" if is_mo(self.env) else self.env
+        return (*out, *(f"{e}." for e in ("delivery", "doom", "mo") if e != env))
+
+    @property
     def config_hash(self) -> str:
-        """Identity of the resolved settings (see `settings_hash`)."""
-        return settings_hash(self.flat(), HASH_BASELINE)
+        """Identity of the resolved settings (see `settings_hash`). The settings this run uses count against
+        the fixed HASH_BASELINE; those it never reads count against the current defaults, as all did before
+        the baseline existed, so a default changed there (say an OP-RL setting) moves no main-only hash."""
+        live = {k: _plain(v) for k, v in RunConfig().flat().items()}
+        reference = {**HASH_BASELINE, **{k: v for k, v in live.items() if k.startswith(self.unused)}}
+        return settings_hash(self.flat(), reference)
 
 
 def _plain(value: Any) -> Any:
@@ -779,7 +813,11 @@ def check_experiments(env: str, experiments: Path | None = None, overrides: dict
 
 
 def from_toml(text: str) -> RunConfig:
-    """Rebuild a run's config from its `config.toml` artifact."""
-    cfg = build(RunConfig, tomllib.loads(text))
+    """Rebuild a run's config from its `config.toml` artifact. A setting the file lacks was added after the
+    run was made: it takes its HASH_BASELINE value (the behaviour the run had), not today's default."""
+    data = tomllib.loads(text)
+    stored = flatten(data)
+    older = {k: v for k, v in HASH_BASELINE.items() if k not in stored}
+    cfg = build(RunConfig, merge(nest(older), data))
     cfg.validate()
     return cfg

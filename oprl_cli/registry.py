@@ -42,6 +42,8 @@ class EnvInfo(NamedTuple):
     reward_dim: int
     objective_names: tuple[str, ...]
     feature_names: tuple[str, ...]
+    state_feature: str | None = None
+    """The feature OP-RL's learned weights are shown against (`balance/diagnostics.py`), if the env names one."""
 
 
 def settings_field(env: str) -> str:
@@ -73,7 +75,8 @@ def env_info(env: gym.Env) -> EnvInfo:
     dim = int(_attr(env, "reward_dim", 0))
     names = tuple(_attr(env, "objective_names", None) or (f"obj{i}" for i in range(dim)))
     features = tuple(_attr(env, "feature_names", ()))
-    return EnvInfo(env.observation_space, env.action_space, dim, names, features)
+    state = _attr(env, "state_feature", None)
+    return EnvInfo(env.observation_space, env.action_space, dim, names, features, state)
 
 
 @functools.lru_cache(maxsize=32)

@@ -289,8 +289,12 @@ def train(
                 clock.lap("balance")
 
                 # 4. learn: the learner's own schedule, on batches scalarised with the current weights
+                # (a batch drawn while the scheme holds the policy back is dropped: A2C's rollout restarts)
                 for _ in range(learner.updates_due(before, env_steps)):
-                    metrics = learner.update(learner.next_batch(), scheme)
+                    batch = learner.next_batch()
+                    if not scheme.policy_may_learn():
+                        continue
+                    metrics = learner.update(batch, scheme)
                     _check_finite(metrics, env_steps)
                     for key, value in metrics.items():
                         window.setdefault(key, []).append(value)

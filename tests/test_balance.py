@@ -117,3 +117,67 @@ def test_oprl_weight_net_on_screens_scalarizes_only_rewarding_rows():
     w = scheme.weights(obs, torch.tensor([0, 3, 4])).detach()
     assert torch.allclose(w.sum(-1), torch.ones(3))
     assert r.tolist() == pytest.approx([0.0, float(w[1, 0]), float(w[2, 2])])
+
+
+def _scripted_episode(env, charge_below: int, farm_after: int, rng, eps: float = 0.1) -> Trajectory:
+    """Charging & delivery played by a scripted policy: to the next package, to the station once the
+    battery is at most `charge_below`, and from `farm_after` deliveries on, to the station to bump its
+    corner for ever (a charge at full battery each step); random moves with probability `eps`."""
+    env.reset(seed=0)
+    obs, actions, rewards, done = [], [], [], False
+    while not done:
+        s = env.unwrapped._state
+        farming = s.package >= farm_after or s.battery <= charge_below
+        row, col = env.unwrapped.station if farming else env.unwrapped.packages[s.package]
+        if (s.row, s.col) != (row, col):
+            action = (0 if row < s.row else 1) if s.row != row else (2 if col < s.col else 3)
+        else:
+            action = 0 if s.row == 0 else 3  # into the wall: stay (the station is the corner (0, 4))
+        if rng.random() < eps:
+            action = int(rng.integers(4))
+        obs.append(env.unwrapped.observe(s))
+        _, reward, terminated, truncated, _ = env.step(action)
+        actions.append(action)
+        rewards.append(reward)
+        done = terminated or truncated
+    return Trajectory(np.stack(obs), np.asarray(actions), np.stack(rewards).astype(np.float32))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_balancer_alone_recovers_charging_at_low_battery_from_scripted_trajectories(seed):
+    """A planted buffer with a known answer, apart from the RL loop: trajectories of scripted policies that
+    charge below a battery threshold (more deliveries) or farm charges at full battery (fewer). OP-Pareto
+    ranks the farmers low, so one WeightUpdate must weight a charge at low battery well above a charge at
+    full battery (the paper's Table II pattern), deliveries near 1, with bounded logit gaps."""
+    from envs.delivery import ChargingDeliveryEnv
+    from oprl_cli.registry import env_info
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    env = ChargingDeliveryEnv()
+    info = env_info(env)
+    assert info.state_feature == "battery"
+    scheme = make_scheme(SchemeConfig(name="oprl", oprl=OPRLConfig(capacity=60, retain=10)), info, rng)
+    episodes = []
+    for _ in range(60):
+        charge_below, farm_after = int(rng.choice([2, 4, 6, 8, 10])), int(rng.choice([0, 1, 2, 4, 8, 99, 99, 99]))
+        episodes.append(_scripted_episode(env, charge_below, farm_after, rng))
+        scheme.observe_episode(episodes[-1])
+    assert not scheme.policy_may_learn()  # Algorithm 1: no PolicyUpdate before the first WeightUpdate
+    metrics = scheme.update()
+    assert scheme.policy_may_learn()
+
+    def weights_where(objective: int) -> tuple[np.ndarray, np.ndarray]:
+        rows = [(t.obs[t.rewards[:, objective] > 0], t.actions[t.rewards[:, objective] > 0]) for t in episodes]
+        obs, actions = np.concatenate([o for o, _ in rows]), np.concatenate([a for _, a in rows])
+        with torch.no_grad():
+            return obs[:, 1], scheme.weights(torch.from_numpy(obs), torch.from_numpy(actions)).numpy()
+
+    battery, w = weights_where(1)
+    low, full = w[battery <= 9, 1].mean(), w[battery >= 19, 1].mean()
+    assert low >= 0.3 and full <= 0.1 and low >= 5 * full, (low, full)
+    assert weights_where(0)[1][:, 0].mean() >= 0.9
+    assert metrics["balancer/logit_gap_max"] < 8 and metrics["balancer/pair_accuracy"] > 0.95
+    # the diagnostics name the clauses and the weights by battery bin
+    assert metrics["balancer/pairs_absolute"] > metrics["balancer/pairs_pareto_only"] > 0
+    assert metrics["balancer/w_charges/battery_0-5"] > metrics["balancer/w_charges/battery_15-20"]

@@ -83,6 +83,7 @@ class DoomDefendLineAcidEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 35 // 4}
     objective_names = ("kills", "clips", "medkits")
     feature_names = ("health", "ammo", "kills", "clips", "medkits")
+    state_feature = "health"  # what OP-RL's weights are shown against (Fig. 10)
 
     def __init__(
         self,

@@ -55,6 +55,10 @@ class RewardScheme:
                 out[rows] = (w * rewards[rows]).sum(-1)
             return out
 
+    def policy_may_learn(self) -> bool:
+        """False while the policy must not learn yet (OP-RL before its first WeightUpdate, Algorithm 1)."""
+        return True
+
     def observe_episode(self, trajectory: Trajectory) -> None:
         """Called by the trainer with every finished episode."""
 

@@ -8,6 +8,8 @@ One iteration, driven by the trainer:
   3. retain the top K trajectories (line 7 of the next iteration).
 PolicyUpdate (lines 13-16) is the learner's own update schedule: every learner step scalarises
 its batch with the CURRENT W, so the policy always optimises the latest balanced reward (eq. (6)).
+With `policy_waits` (the default) the policy does not learn before the first WeightUpdate.
+The fit itself is `preference.fit`; what each iteration did is logged by `diagnostics`.
 """
 
 from __future__ import annotations
@@ -16,11 +18,12 @@ import time
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 
 from oprl_cli import obs as obs_util
+from oprl_cli.balance import diagnostics
 from oprl_cli.balance.base import RewardScheme, Trajectory
 from oprl_cli.balance.buffer import Packed, TrajectoryBuffer
+from oprl_cli.balance.preference import fit
 from oprl_cli.balance.weight_net import WeightNet
 from oprl_cli.config import OPRLConfig
 from oprl_cli.registry import EnvInfo
@@ -29,9 +32,19 @@ from oprl_cli.registry import EnvInfo
 class OPRL(RewardScheme):
     def __init__(self, cfg: OPRLConfig, info: EnvInfo, rng: np.random.Generator):
         self.cfg = cfg
+        self.info = info
         self.reward_dim = info.reward_dim
         self.rng = rng
-        self.net = WeightNet(
+        self.feature = diagnostics.state_feature(info.state_feature, info.feature_names, info.observation_space)
+        self.net = self._new_net()
+        self.optimizer = self._new_optimizer()
+        self.buffer = TrajectoryBuffer(cfg.capacity)
+        self.pending: list[Trajectory] = []  # episodes that ended after the buffer filled
+        self.iteration = 0
+
+    def _new_net(self) -> WeightNet:
+        info, cfg = self.info, self.cfg
+        return WeightNet(
             info.observation_space,
             int(info.action_space.n),
             info.reward_dim,
@@ -39,13 +52,17 @@ class OPRL(RewardScheme):
             initial_main_weight=cfg.initial_main_weight or None,
             cnn=cfg.cnn,
         )
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate, fused=True)
-        self.buffer = TrajectoryBuffer(cfg.capacity)
-        self.pending: list[Trajectory] = []  # episodes that ended after the buffer filled
-        self.iteration = 0
+
+    def _new_optimizer(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam(
+            self.net.parameters(), lr=self.cfg.learning_rate, weight_decay=self.cfg.weight_decay, fused=True
+        )
 
     def weights(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net(obs, actions)
+
+    def policy_may_learn(self) -> bool:
+        return self.iteration > 0 or not self.cfg.policy_waits
 
     def observe_episode(self, trajectory: Trajectory) -> None:
         if self.buffer.full:
@@ -72,37 +89,48 @@ class OPRL(RewardScheme):
         t0 = time.perf_counter()
         pairs = self.buffer.ordered_pairs()
         packed = self.buffer.pack()
-        losses = []
-        if len(pairs):
-            for _ in range(self.cfg.weight_updates):
-                batch = pairs[self.rng.integers(0, len(pairs), size=self.cfg.pair_batch)]
-                ids, inverse = np.unique(batch, return_inverse=True)
-                ret = self.learned_returns(packed, ids)
-                better, worse = ret[inverse[:, 0]], ret[inverse[:, 1]]
-                # eq. (9): -log P[tau1 > tau2] with P from eq. (8) = softplus(R(tau2) - R(tau1))
-                loss = F.softplus(worse - better).mean()
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                self.optimizer.step()
-                losses.append(loss.item())
-        accuracy = self.pair_accuracy(packed, pairs)
         returns = self.buffer.return_matrix()
+        if self.cfg.refit and self.iteration > 0:  # a fresh init in the same module (the trainer holds it)
+            self.net.load_state_dict(self._new_net().state_dict())
+            self.optimizer = self._new_optimizer()
+        metrics: dict[str, float] = {}
+        if len(pairs):  # no strictly ordered pair, no loss (rather than a NaN that would read as divergence)
+            metrics.update(
+                fit(lambda ids: self.learned_returns(packed, ids), self.optimizer, pairs, self.cfg, self.rng)
+            )
         n = len(returns)
-        metrics = {
-            "balancer/iteration": float(self.iteration),
-            "balancer/pair_accuracy": accuracy,
-            "balancer/ordered_pair_share": len(pairs) / max(n * (n - 1) / 2, 1),
-            "balancer/buffer_best_main": float(returns[:, 0].max()),
-            "balancer/buffer_mean_main": float(returns[:, 0].mean()),
-        }
-        if losses:  # no strictly ordered pair, no loss (rather than a NaN that would read as divergence)
-            metrics["balancer/loss"] = float(np.mean(losses))
+        metrics.update(
+            {
+                "balancer/iteration": float(self.iteration),
+                "balancer/pair_accuracy": self.pair_accuracy(packed, pairs),
+                "balancer/ordered_pair_share": len(pairs) / max(n * (n - 1) / 2, 1),
+                "balancer/buffer_best_main": float(returns[:, 0].max()),
+                "balancer/buffer_mean_main": float(returns[:, 0].mean()),
+                **diagnostics.pair_clauses(returns, pairs),
+                **self._weight_diagnostics(packed),
+            }
+        )
         self.buffer.retain(self.cfg.retain)
         while self.pending and not self.buffer.full:
             self.buffer.add(self.pending.pop(0))
         self.iteration += 1
         metrics["perf/balancer_seconds"] = time.perf_counter() - t0
         return metrics
+
+    def _weight_diagnostics(self, packed: Packed) -> dict[str, float]:
+        """Logit gaps and, per state bin, the weights at the buffer's rewarding steps (`diagnostics`)."""
+        if not len(packed.actions):
+            return {}
+        with torch.no_grad():
+            logits = self.net.logits(packed.obs, packed.actions)
+        out = diagnostics.logit_gaps(logits)
+        if self.feature is not None:
+            vec = packed.obs["features"] if isinstance(packed.obs, dict) else packed.obs
+            values = vec[:, self.feature.index].numpy()
+            weights = torch.softmax(logits, -1).numpy()
+            names = self.info.objective_names
+            out.update(diagnostics.weights_by_state(weights, packed.rewards.numpy(), values, self.feature, names))
+        return out
 
     def pair_accuracy(self, packed: Packed, pairs: np.ndarray) -> float:
         """Share of strictly ordered buffer pairs whose order the learned returns reproduce."""

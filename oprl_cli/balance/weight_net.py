@@ -41,6 +41,10 @@ class WeightNet(nn.Module):
             bias[0] = math.log(initial_main_weight * (reward_dim - 1) / (1 - initial_main_weight))
             last.bias.data.copy_(bias)
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def logits(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The pre-softmax outputs (their spread is the margin `diagnostics.logit_gaps` watches)."""
         x = torch.cat([self.encoder(obs), F.one_hot(actions.long(), self.n_actions).float()], dim=-1)
-        return torch.softmax(self.head(x), dim=-1)
+        return self.head(x)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(self.logits(obs, actions), dim=-1)

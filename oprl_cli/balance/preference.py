@@ -1,0 +1,79 @@
+"""WeightUpdate (Algorithm 1, lines 9-12): fitting the weight net to OP-Pareto-ordered trajectory pairs
+with the Bradley-Terry model of eqs. (8)-(9), and the regularisers that keep its margins bounded.
+
+Unregularised, the fit pushes every ordered pair's learned-return gap up without end: warm-started across
+iterations, the net's pre-softmax gaps reached 10-37 on charging & delivery, where the softmax saturates
+and the net can no longer move (see `diagnostics.logit_gaps`). The settings, each off by default:
+- label noise (Christiano et al. 2017, the paper's source for eqs. (8)-(9), assume 10%): the preference
+  is taken as right with probability 1 - eps and a coin flip otherwise, so a pair ordered with a large
+  margin stops pulling;
+- weight decay (Adam's L2 term) on the net's parameters;
+- refit: a freshly initialised net (and optimiser) at each iteration instead of a warm start;
+- early stopping: a share of the pairs held out, the fit stopped once their loss stops improving.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from oprl_cli.config import OPRLConfig
+
+CHECK_EVERY = 20
+"""WeightUpdate steps between two held-out evaluations (early stopping)."""
+PATIENCE = 2
+"""Held-out evaluations without improvement before the fit stops."""
+
+
+def preference_loss(better: torch.Tensor, worse: torch.Tensor, label_noise: float = 0.0) -> torch.Tensor:
+    """Mean of eq. (9), -log P[tau1 > tau2], with P from eq. (8) = sigmoid(R(tau1) - R(tau2)), mixed with
+    a uniform response of probability `label_noise`: P_eps = (1 - eps) P + eps / 2."""
+    if label_noise == 0:
+        return F.softplus(worse - better).mean()  # -log sigmoid(better - worse), stably
+    p = (1 - label_noise) * torch.sigmoid(better - worse) + label_noise / 2
+    return -torch.log(p).mean()
+
+
+def fit(
+    returns_of: Callable[[np.ndarray], torch.Tensor],
+    optimizer: torch.optim.Optimizer,
+    pairs: np.ndarray,
+    cfg: OPRLConfig,
+    rng: np.random.Generator,
+) -> dict[str, float]:
+    """Up to `cfg.weight_updates` Adam steps on batches of `pairs` ([P, 2], better first); `returns_of(ids)`
+    gives the learned returns of trajectories `ids` (differentiable). Returns `balancer/` metrics."""
+    held = np.zeros((0, 2), dtype=pairs.dtype)
+    if cfg.holdout > 0 and len(pairs) >= 10:
+        order = rng.permutation(len(pairs))
+        cut = max(1, int(round(cfg.holdout * len(pairs))))
+        held, pairs = pairs[order[:cut]], pairs[order[cut:]]
+    losses: list[float] = []
+    best, stale, steps = float("inf"), 0, 0
+    for step in range(cfg.weight_updates):
+        batch = pairs[rng.integers(0, len(pairs), size=cfg.pair_batch)]
+        loss = _loss(returns_of, batch, cfg.label_noise)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+        steps = step + 1
+        if len(held) and steps % CHECK_EVERY == 0:
+            with torch.no_grad():
+                now = _loss(returns_of, held, cfg.label_noise).item()
+            best, stale = (now, 0) if now < best - 1e-4 else (best, stale + 1)
+            if stale >= PATIENCE:
+                break
+    metrics = {"balancer/loss": float(np.mean(losses)), "balancer/fit_steps": float(steps)}
+    if len(held):
+        metrics["balancer/heldout_loss"] = best
+    return metrics
+
+
+def _loss(returns_of: Callable[[np.ndarray], torch.Tensor], batch: np.ndarray, label_noise: float) -> torch.Tensor:
+    ids, inverse = np.unique(batch, return_inverse=True)  # NumPy >= 2: `inverse` keeps batch's [n, 2] shape
+    ret = returns_of(ids)
+    return preference_loss(ret[inverse[:, 0]], ret[inverse[:, 1]], label_noise)
