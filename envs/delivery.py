@@ -155,9 +155,12 @@ class ChargingDeliveryEnv(gym.Env):
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
+        before = self._state.tick
         self._state, (delivered, charged), terminated, truncated = self.transition(self._state, int(action))
         reward = np.array([delivered, charged], dtype=np.float32)
-        return self.observe(self._state), reward, terminated, truncated, self._info(self._state)
+        # a charge "consumes five time steps" (Sec. VI-A): learners discount the next state by gamma^ticks
+        info = {**self._info(self._state), "ticks": self._state.tick - before}
+        return self.observe(self._state), reward, terminated, truncated, info
 
     def _info(self, s: DeliveryState) -> dict[str, Any]:
         return {

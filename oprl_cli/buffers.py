@@ -18,10 +18,12 @@ class ReplaySamples(NamedTuple):
     next_obs: torch.Tensor
     terminated: torch.Tensor
     """1.0 where the episode terminated (no bootstrap); truncation is not termination."""
+    ticks: torch.Tensor
+    """Time steps the action took (the TD target discounts s' by gamma^ticks)."""
 
 
 class ReplayBuffer:
-    """Fixed-capacity ring buffer of (s, a, r_vec, s', terminated)."""
+    """Fixed-capacity ring buffer of (s, a, r_vec, s', terminated, ticks)."""
 
     def __init__(self, capacity: int, obs_shape: tuple[int, ...], reward_dim: int):
         self.capacity = capacity
@@ -30,15 +32,17 @@ class ReplayBuffer:
         self.actions = np.zeros(capacity, dtype=np.int64)
         self.rewards = np.zeros((capacity, reward_dim), dtype=np.float32)
         self.terminated = np.zeros(capacity, dtype=np.float32)
+        self.ticks = np.ones(capacity, dtype=np.float32)  # ones: a checkpoint saved without ticks loads as before
         self.pos = 0
         self.size = 0
 
-    def add(self, obs, actions, rewards, next_obs, terminated) -> None:
+    def add(self, obs, actions, rewards, next_obs, terminated, ticks) -> None:
         """Add one transition per env (leading axis = envs)."""
         for i in range(len(actions)):
             p = self.pos
             self.obs[p], self.next_obs[p] = obs[i], next_obs[i]
             self.actions[p], self.rewards[p], self.terminated[p] = actions[i], rewards[i], terminated[i]
+            self.ticks[p] = ticks[i]
             self.pos = (p + 1) % self.capacity
             self.size = min(self.size + 1, self.capacity)
 
@@ -50,10 +54,13 @@ class ReplayBuffer:
             torch.from_numpy(self.rewards[idx]),
             torch.from_numpy(self.next_obs[idx]),
             torch.from_numpy(self.terminated[idx]),
+            torch.from_numpy(self.ticks[idx]),
         )
 
     def state_dict(self) -> dict[str, object]:
-        return {k: getattr(self, k) for k in ("obs", "next_obs", "actions", "rewards", "terminated", "pos", "size")}
+        return {
+            k: getattr(self, k) for k in ("obs", "next_obs", "actions", "rewards", "terminated", "ticks", "pos", "size")
+        }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         for key, value in state.items():

@@ -351,6 +351,10 @@ class RunConfig:
     """A2C settings."""
     gamma: float = 0.95
     """Discount factor (0.95 in every OP-RL experiment of the paper)."""
+    discount_ticks: bool = True
+    """Time-consistent discounting for every scheme and learner: a step whose `info["ticks"]` says it took
+    k time steps (a charge on charging & delivery: 1 + charge_ticks) discounts what follows by gamma^k
+    (False: gamma per decision, whatever the time the action took). Envs that report no ticks: 1."""
     seed: int = 0
     """Seeds torch, numpy and the environments."""
     total_steps: int = 60_000

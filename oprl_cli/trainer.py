@@ -127,9 +127,10 @@ def build(cfg: RunConfig) -> tuple[EnvInfo, RewardScheme, Learner]:
     probe.close()
     scheme = make_scheme(cfg.scheme, info, np.random.default_rng([cfg.seed, 1]))
     if cfg.learner == "a2c":
-        learner: Learner = A2C(cfg.a2c, info, cfg.gamma, cfg.n_envs)
+        learner: Learner = A2C(cfg.a2c, info, cfg.gamma, cfg.n_envs, cfg.discount_ticks)
     else:
-        learner = DQN(cfg.dqn, info, cfg.gamma, cfg.total_steps, np.random.default_rng([cfg.seed, 0]))
+        rng = np.random.default_rng([cfg.seed, 0])
+        learner = DQN(cfg.dqn, info, cfg.gamma, cfg.total_steps, rng, cfg.discount_ticks)
     return info, scheme, learner
 
 

@@ -20,6 +20,11 @@ import numpy as np
 from oprl_cli import obs as obs_util
 
 
+def step_ticks(infos: list[dict[str, Any]]) -> np.ndarray:
+    """The time steps each env's last action took (`info["ticks"]`; 1 where the env does not say)."""
+    return np.array([info.get("ticks", 1) for info in infos], dtype=np.float32)
+
+
 class StepBatch(NamedTuple):
     obs: np.ndarray
     """Next observations; the reset observation where an episode just ended."""

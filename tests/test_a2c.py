@@ -23,6 +23,12 @@ def test_n_step_returns_by_hand():
     returns = n_step_returns(rewards, dones, torch.tensor([5.0]), gamma=0.5)
     # t=2: 2 + 0.5*5 = 4.5; t=1 ends its episode: 0; t=0: 1 + 0.5*0 = 1
     assert returns[:, 0].tolist() == [1.0, 0.0, 4.5]
+    # per-step factors (gamma^ticks): step 2 took 2 ticks, so its successor counts 0.25
+    returns = n_step_returns(
+        rewards, torch.zeros(3, 1), torch.tensor([8.0]), gamma=torch.tensor([[0.5], [0.5], [0.25]])
+    )
+    # t=2: 2 + 0.25*8 = 4; t=1: 0 + 0.5*4 = 2; t=0: 1 + 0.5*2 = 2
+    assert returns[:, 0].tolist() == [2.0, 2.0, 4.0]
 
 
 def test_truncation_bootstraps_from_the_true_final_observation():

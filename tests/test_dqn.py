@@ -15,15 +15,35 @@ def test_td_target_bootstraps_on_truncation_but_not_termination():
     _, scheme, dqn = build(cfg)
     obs = torch.tensor([[0.0, 30, 8, 0], [0.0, 30, 8, 0]])
     next_obs = torch.tensor([[1.0, 29, 8, 0], [1.0, 29, 8, 0]])
-    batch = ReplaySamples(
-        obs, torch.tensor([3, 3]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), next_obs, torch.tensor([0.0, 1.0])
-    )
+    rewards, ones = torch.tensor([[1.0, 0.0], [1.0, 0.0]]), torch.ones(2)
+    batch = ReplaySamples(obs, torch.tensor([3, 3]), rewards, next_obs, torch.tensor([0.0, 1.0]), ones)
     with torch.no_grad():
         next_max = dqn.target(next_obs).max(-1).values
         q = dqn.q(obs)[:, 3]
     expected = torch.nn.functional.smooth_l1_loss(q, torch.tensor([1.0 + 0.5 * next_max[0].item(), 1.0]))
     metrics = dqn.update(batch, scheme)
     assert abs(metrics["train/loss"] - expected.item()) < 1e-6
+
+
+def test_a_step_that_took_six_ticks_discounts_the_next_state_by_gamma_to_the_sixth():
+    """A charge takes 1 + charge_ticks = 6 time steps (Sec. VI-A): its TD target is r + gamma^6 max Q(s')."""
+    cfg = tiny(gamma=0.5, **{"dqn.learning_rate": 1e-12})  # a negligible step: the target net stays put
+    env = make_env(cfg)
+    env.reset(seed=0)
+    *_, info = env.step(3)  # right: onto (0, 1), an ordinary step
+    assert info["ticks"] == 1
+    *_, info = env.step(3)  # onto the station (0, 2): a charge
+    assert info["ticks"] == 1 + cfg.delivery.charge_ticks == 6
+    _, scheme, dqn = build(cfg)
+    obs, next_obs = torch.tensor([[1.0, 28, 8, 0]]), torch.tensor([[2.0, 30, 8, 1]])
+    with torch.no_grad():
+        next_max, q = dqn.target(next_obs).max(-1).values.item(), dqn.q(obs)[0, 3].item()
+    for ticks in (1.0, 6.0):
+        batch = ReplaySamples(
+            obs, torch.tensor([3]), torch.tensor([[0.0, 1.0]]), next_obs, torch.zeros(1), torch.tensor([ticks])
+        )
+        expected = torch.nn.functional.smooth_l1_loss(torch.tensor([q]), torch.tensor([0.5**ticks * next_max]))
+        assert dqn.update(batch, scheme)["train/loss"] == pytest.approx(expected.item(), abs=1e-6)
 
 
 def test_epsilon_decays_linearly_to_a_positive_floor():

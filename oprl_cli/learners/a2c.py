@@ -22,6 +22,7 @@ from oprl_cli.balance.base import RewardScheme
 from oprl_cli.config import A2CConfig
 from oprl_cli.learners.networks import obs_encoder
 from oprl_cli.registry import EnvInfo
+from oprl_cli.vec_env import step_ticks
 
 State = tuple[torch.Tensor, torch.Tensor]
 
@@ -80,6 +81,8 @@ class Rollout(NamedTuple):
     """[T, N] 1.0 where the episode ended after step t (terminated or truncated)."""
     truncation_values: torch.Tensor
     """[T, N] V(true final observation) where the episode was truncated after step t, else 0."""
+    ticks: torch.Tensor
+    """[T, N] time steps action t took (what follows it is discounted by gamma^ticks)."""
     initial_state: State
     last_obs: object
     last_starts: torch.Tensor
@@ -104,6 +107,7 @@ class RolloutStorage:
         self.starts = np.zeros((n_steps, n_envs), np.float32)
         self.dones = np.zeros((n_steps, n_envs), np.float32)
         self.truncation_values = np.zeros((n_steps, n_envs), np.float32)
+        self.ticks = np.ones((n_steps, n_envs), np.float32)
         self.initial_state: State | None = None
         self.pos = 0
 
@@ -111,7 +115,7 @@ class RolloutStorage:
     def full(self) -> bool:
         return self.pos >= self.n_steps
 
-    def add(self, obs, actions, rewards, starts, dones, truncation_values) -> None:
+    def add(self, obs, actions, rewards, starts, dones, truncation_values, ticks) -> None:
         p = self.pos
         if isinstance(self.obs, dict):
             for key, value in obs.items():
@@ -119,7 +123,7 @@ class RolloutStorage:
         else:
             self.obs[p] = obs
         self.actions[p], self.rewards[p], self.starts[p] = actions, rewards, starts
-        self.dones[p], self.truncation_values[p] = dones, truncation_values
+        self.dones[p], self.truncation_values[p], self.ticks[p] = dones, truncation_values, ticks
         self.pos += 1
 
     def get(self, last_obs, last_starts: np.ndarray) -> Rollout:
@@ -131,6 +135,7 @@ class RolloutStorage:
             torch.from_numpy(self.starts),
             torch.from_numpy(self.dones),
             torch.from_numpy(self.truncation_values),
+            torch.from_numpy(self.ticks),
             self.initial_state,
             obs_util.to_tensor(last_obs),
             torch.from_numpy(last_starts),
@@ -139,12 +144,16 @@ class RolloutStorage:
         return rollout
 
 
-def n_step_returns(rewards: torch.Tensor, dones: torch.Tensor, last_value: torch.Tensor, gamma: float) -> torch.Tensor:
-    """R_t = r_t + gamma (1 - done_t) R_{t+1}, R_T = V(s_T): the returns of A2C ([T, N])."""
+def n_step_returns(
+    rewards: torch.Tensor, dones: torch.Tensor, last_value: torch.Tensor, gamma: float | torch.Tensor
+) -> torch.Tensor:
+    """R_t = r_t + gamma_t (1 - done_t) R_{t+1}, R_T = V(s_T): the returns of A2C ([T, N]); `gamma` is one
+    factor or [T, N] (gamma^ticks of each step)."""
+    gammas = torch.as_tensor(gamma, dtype=rewards.dtype).expand_as(rewards)
     returns = torch.empty_like(rewards)
     running = last_value
     for t in range(len(rewards) - 1, -1, -1):
-        running = rewards[t] + gamma * (1.0 - dones[t]) * running
+        running = rewards[t] + gammas[t] * (1.0 - dones[t]) * running
         returns[t] = running
     return returns
 
@@ -152,8 +161,8 @@ def n_step_returns(rewards: torch.Tensor, dones: torch.Tensor, last_value: torch
 class A2C:
     """Synchronous A2C over `n_envs` envs; the trainer drives it (act -> observe -> update when due)."""
 
-    def __init__(self, cfg: A2CConfig, info: EnvInfo, gamma: float, n_envs: int):
-        self.cfg, self.gamma, self.n_envs = cfg, gamma, n_envs
+    def __init__(self, cfg: A2CConfig, info: EnvInfo, gamma: float, n_envs: int, discount_ticks: bool = True):
+        self.cfg, self.gamma, self.n_envs, self.discount_ticks = cfg, gamma, n_envs, discount_ticks
         self.net = RecurrentActorCritic(info.observation_space, int(info.action_space.n), cfg.cnn, cfg.lstm_hidden)
         self.optimizer = torch.optim.RMSprop(self.net.parameters(), lr=cfg.learning_rate, alpha=0.99, eps=1e-5)
         self.storage = RolloutStorage(cfg.n_steps, n_envs, info.observation_space, info.reward_dim)
@@ -183,7 +192,8 @@ class A2C:
                 _, value, _ = self.net.step(final, state, torch.zeros(len(cut)))
             truncation_values[cut] = value.numpy()
         dones = (step.terminated | step.truncated).astype(np.float32)
-        self.storage.add(obs, actions, step.rewards, self.starts, dones, truncation_values)
+        ticks = step_ticks(step.infos) if self.discount_ticks else np.ones(self.n_envs, np.float32)
+        self.storage.add(obs, actions, step.rewards, self.starts, dones, truncation_values, ticks)
         self.starts = dones
         self.last_obs = step.obs
 
@@ -215,10 +225,11 @@ class A2C:
         flat_actions = batch.actions.reshape(-1)
         # eq. (4) with the scheme's CURRENT weights, then the n-step returns (Sec. VI-C.1)
         balanced = scheme.scalarize(batch.obs, flat_actions, batch.rewards.reshape(steps * n, -1)).view(steps, n)
-        balanced = balanced + self.gamma * batch.truncation_values
+        gammas = self.gamma**batch.ticks
+        balanced = balanced + gammas * batch.truncation_values
         with torch.no_grad():
             _, last_value, _ = self.net.step(batch.last_obs, self.state, batch.last_starts)
-        returns = n_step_returns(balanced, batch.dones, last_value, self.gamma)
+        returns = n_step_returns(balanced, batch.dones, last_value, gammas)
 
         logits, values = self.net.sequence(batch.obs, batch.initial_state, batch.starts)
         dist = torch.distributions.Categorical(logits=logits)

@@ -13,6 +13,7 @@ from oprl_cli.buffers import ReplayBuffer, ReplaySamples
 from oprl_cli.config import DQNConfig
 from oprl_cli.learners.networks import QNetwork
 from oprl_cli.registry import EnvInfo
+from oprl_cli.vec_env import step_ticks
 
 
 class DQN:
@@ -22,8 +23,17 @@ class DQN:
     TD target bootstraps on truncation but not on termination.
     """
 
-    def __init__(self, cfg: DQNConfig, info: EnvInfo, gamma: float, total_steps: int, rng: np.random.Generator):
+    def __init__(
+        self,
+        cfg: DQNConfig,
+        info: EnvInfo,
+        gamma: float,
+        total_steps: int,
+        rng: np.random.Generator,
+        discount_ticks: bool = True,
+    ):
         self.cfg, self.gamma, self.total_steps, self.rng = cfg, gamma, total_steps, rng
+        self.discount_ticks = discount_ticks
         self.n_actions = int(info.action_space.n)
         self.q = QNetwork(info.observation_space, self.n_actions, cfg.hidden)
         self.target = QNetwork(info.observation_space, self.n_actions, cfg.hidden)
@@ -50,7 +60,8 @@ class DQN:
 
     def observe(self, obs: np.ndarray, actions: np.ndarray, step) -> None:
         """Store the vector step (a `StepBatch`) that followed `act(obs)`; s' is the TRUE next state."""
-        self.replay.add(obs, actions, step.rewards, step.final_obs, step.terminated)
+        ticks = step_ticks(step.infos) if self.discount_ticks else np.ones(len(actions), np.float32)
+        self.replay.add(obs, actions, step.rewards, step.final_obs, step.terminated, ticks)
 
     def policy(self, deterministic: bool = True) -> Callable[[np.ndarray], int]:
         """The greedy single-env policy used by evaluation."""
@@ -70,7 +81,7 @@ class DQN:
         reward = scheme.scalarize(batch.obs, batch.actions, batch.rewards)
         with torch.no_grad():
             next_q = self.target(batch.next_obs).max(-1).values
-            target = reward + self.gamma * (1.0 - batch.terminated) * next_q
+            target = reward + self.gamma**batch.ticks * (1.0 - batch.terminated) * next_q
         q = self.q(batch.obs).gather(1, batch.actions[:, None]).squeeze(1)
         loss = F.smooth_l1_loss(q, target)
         self.optimizer.zero_grad(set_to_none=True)
