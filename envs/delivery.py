@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 from typing import Any, NamedTuple
 
 import gymnasium as gym
@@ -40,7 +41,9 @@ class ChargingDeliveryEnv(gym.Env):
     ## Observation Space
     `Box(4,)` float32: `[cell, battery, package, charges]` where `cell = row * size + col` is the
     agent's cell, `battery` the remaining charge, `package` the cell index of the current package
-    (-1 once all are delivered) and `charges` the number of charges so far (Appendix C-A).
+    (-1 once all are delivered) and `charges` the number of charges so far (Appendix C-A). Bounds:
+    the grid's cells, `capacity`, and for `charges` the most one episode can hold (`max_charges`; with
+    `tight_bounds=False`, `max_ticks`).
 
     ## Action Space
     `Discrete(4)`: 0 up, 1 down, 2 left, 3 right. A move into the border leaves the agent in place.
@@ -58,6 +61,8 @@ class ChargingDeliveryEnv(gym.Env):
     ## Episode Termination
     Terminated when the last package is delivered or the battery reaches 0 off the station.
     Truncated once `max_ticks` ticks have passed (a charge started before the limit completes first).
+    `info["ticks"]` is the number of ticks the step took (1, or 1 + charge_ticks for a charge): learners
+    discount what follows by gamma^ticks (`discount_ticks`).
 
     ## Arguments
     Every number of the game is a constructor setting; the defaults are the paper's game.
@@ -78,6 +83,7 @@ class ChargingDeliveryEnv(gym.Env):
         charge_amount: int = 20,
         charge_ticks: int = 5,
         max_ticks: int = 100,
+        tight_bounds: bool = True,
         render_mode: str | None = None,
     ):
         cells = [tuple(station), tuple(start), *map(tuple, packages)]
@@ -102,13 +108,18 @@ class ChargingDeliveryEnv(gym.Env):
         n_cells = size * size
         self.observation_space = spaces.Box(
             low=np.array([0, 0, -1, 0], dtype=np.float32),
-            high=np.array([n_cells - 1, capacity, n_cells - 1, max_ticks], dtype=np.float32),
+            high=np.array([n_cells - 1, capacity, n_cells - 1, self.max_charges(tight_bounds)], dtype=np.float32),
             dtype=np.float32,
         )
         self.action_space = spaces.Discrete(4)
         self.reward_space = spaces.Box(low=0.0, high=1.0, shape=(2,), dtype=np.float32)
         self.reward_dim = 2
         self._state: DeliveryState | None = None
+
+    def max_charges(self, tight: bool = True) -> int:
+        """The charges feature's upper bound: the most charges one episode can hold (each takes
+        1 + charge_ticks ticks, and one started before max_ticks completes), or max_ticks if not `tight`."""
+        return math.ceil(self.max_ticks / (1 + self.charge_ticks)) if tight else self.max_ticks
 
     # --- dynamics (pure functions of the state, shared by step() and the DP solver) ---
 

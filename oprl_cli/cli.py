@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from oprl_cli.config import ConfigError, parse_set, resolve
+from oprl_cli.config import COMPARISONS, ConfigError, parse_set, resolve
 
 try:  # recent Typer vendors its own copy of click
     from typer._click.exceptions import NoArgsIsHelpError, UsageError
@@ -247,9 +247,6 @@ def eval_(
         )
 
 
-COMPARISONS = ("baselines",)
-
-
 class SweepDisplay:
     """One live view: overall progress, and per running child its env steps and main objective."""
 
@@ -285,7 +282,10 @@ class SweepDisplay:
 
 @app.command()
 def compare(
-    what: Annotated[str, typer.Argument(help="What to compare: baselines (every grid of the env).")],
+    what: Annotated[
+        str,
+        typer.Argument(help="What to compare: baselines (the paper's grids) or ablation (OP-RL's fixes, issue 16)."),
+    ],
     env: Annotated[str, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id>.")] = "delivery",
     main: MainObjective = None,
     seeds: Annotated[
@@ -323,7 +323,7 @@ def compare(
         raise fail("--workers is for the local backend; with --backend ray set --cpus-per-child")
     try:
         overrides = _main_override(env, main)
-        children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments, overrides)]
+        children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments, overrides, what)]
         tracker = _tracker(tracking_uri)
         runner = RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
     except ConfigError as exc:
@@ -380,9 +380,9 @@ def runs(
     tracking_uri: TrackingUri = None,
 ) -> None:
     """List finished runs with their greedy evaluation, read from MLflow (never trains)."""
+    from oprl_cli.collect import runs_frame, summary_frame
     from oprl_cli.config import ENV_CHOICES, known_env
     from oprl_cli.registry import probe
-    from oprl_cli.tables import runs_frame, summary_frame
 
     if not known_env(env):
         raise fail(f"unknown env {env!r}; allowed: {ENV_CHOICES}")

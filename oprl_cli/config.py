@@ -48,6 +48,9 @@ here with its old-behaviour value (tests/test_config.py refuses a setting missin
 ENV_NAMES = ("delivery", "doom")
 """oprl's own envs; besides them, `mo:<gymnasium id>` names any MO-Gymnasium-style env (envs/mo.py)."""
 ENV_CHOICES = "delivery, doom, mo:<gymnasium id>"
+TICKING_ENVS = ("delivery",)
+"""The envs whose steps report `info["ticks"]` (tests check each env): `discount_ticks` changes nothing
+for the others, so their runs do not read it (RunConfig.unused)."""
 
 
 def known_env(env: str) -> bool:
@@ -88,6 +91,10 @@ class DeliveryConfig:
     """Extra ticks a charge takes."""
     max_ticks: int = 100
     """Ticks before truncation."""
+    tight_bounds: bool = True
+    """The observation space bounds the charges feature by the most charges an episode can hold,
+    ceil(max_ticks / (1 + charge_ticks)) = 17, so the networks' [0, 1] input scaling spans it (False:
+    by max_ticks, as before, which squeezed it into [0, 0.17])."""
 
     def validate(self, path: str) -> None:
         cells = [self.station, self.start, *self.packages]
@@ -436,16 +443,20 @@ class RunConfig:
         out = [p for name, prefixes in scheme.items() if name != self.scheme.name for p in prefixes]
         out += [f"{learner}." for learner in ("dqn", "a2c") if learner != self.learner]
         env = "mo" if is_mo(self.env) else self.env
+        out += [] if env in TICKING_ENVS else ["discount_ticks"]
         return (*out, *(f"{e}." for e in ("delivery", "doom", "mo") if e != env))
 
     @property
     def config_hash(self) -> str:
-        """Identity of the resolved settings (see `settings_hash`). The settings this run uses count against
-        the fixed HASH_BASELINE; those it never reads count against the current defaults, as all did before
-        the baseline existed, so a default changed there (say an OP-RL setting) moves no main-only hash."""
-        live = {k: _plain(v) for k, v in RunConfig().flat().items()}
-        reference = {**HASH_BASELINE, **{k: v for k, v in live.items() if k.startswith(self.unused)}}
-        return settings_hash(self.flat(), reference)
+        """Identity of the resolved settings (see `settings_hash`), against the fixed HASH_BASELINE. A
+        setting this run never reads counts only where it differs from both the baseline and today's
+        default: it changes nothing the run computes (a new OP-RL default moves no main-only hash), and
+        counting it there keeps the hashes of the runs made when every setting counted (Doom's defaults
+        set scheme.oprl.capacity = 500 for every Doom run)."""
+        live = RunConfig().flat()
+        unused = self.unused
+        kept = {k: v for k, v in self.flat().items() if not (k.startswith(unused) and _plain(v) == _plain(live[k]))}
+        return settings_hash(kept, HASH_BASELINE)
 
 
 def _plain(value: Any) -> Any:
@@ -591,6 +602,8 @@ class Grid:
     scheme: str
     set: dict[str, Any]
     sweep: dict[str, list[Any]]
+    comparison: str = "baselines"
+    """The `oprl compare <comparison>` that runs it (COMPARISONS)."""
 
     def points(self) -> list[dict[str, Any]]:
         """The cartesian product of the sweep lists, as override dicts (one per setting)."""
@@ -611,7 +624,9 @@ class EnvExperiments:
 
 
 _ENV_KEYS = ("seeds", "defaults", "budgets", "grids")
-_GRID_KEYS = ("scheme", "set", "sweep")
+_GRID_KEYS = ("scheme", "set", "sweep", "comparison")
+COMPARISONS = ("baselines", "ablation")
+"""`oprl compare <what>`: the paper's baselines (Sec. VI), or the ablation of OP-RL's fixes (issue 16)."""
 
 
 def _flat_layer(table: Any, where: str) -> dict[str, Any]:
@@ -666,7 +681,10 @@ def load_experiments(path: Path) -> dict[str, EnvExperiments]:
             for key, values in sweep.items():
                 if not isinstance(values, list) or not values:
                     raise ConfigError(f"{where} sweep.{key}: expected a non-empty list of values, got {values!r}")
-            grids[name] = Grid(name, scheme, _flat_layer(g.get("set", {}), f"{where} set:"), sweep)
+            comparison = g.get("comparison", "baselines")
+            if comparison not in COMPARISONS:
+                raise ConfigError(f"{where} comparison: unknown {comparison!r}; allowed: {', '.join(COMPARISONS)}")
+            grids[name] = Grid(name, scheme, _flat_layer(g.get("set", {}), f"{where} set:"), sweep, comparison)
         out[env] = EnvExperiments(
             env,
             path,
@@ -777,8 +795,9 @@ def expand(
     only: list[str] | None = None,
     experiments: Path | None = None,
     overrides: dict[str, Any] | None = None,
+    comparison: str = "baselines",
 ) -> list[tuple[str, RunConfig]]:
-    """Every (grid name, config) of the env's grids x settings x seeds, validated up front.
+    """Every (grid name, config) of the env's grids of `comparison` x settings x seeds, validated up front.
 
     Args:
         seeds: use seeds 0..seeds-1 instead of the file's seed list.
@@ -786,16 +805,21 @@ def expand(
         overrides: settings applied to every child, above the grids (the CLI's `--main`).
     """
     exp = _env_experiments(env, experiments)
-    if not exp.grids:
-        raise ConfigError(f"{exp.source}: no grids for env {env!r} (add [{env}.grids.<name>] tables)")
-    unknown = [n for n in only or [] if n not in exp.grids]
+    grids = {name: g for name, g in exp.grids.items() if g.comparison == comparison}
+    if not grids:
+        raise ConfigError(
+            f"{exp.source}: no {comparison} grids for env {env!r} (add [{env}.grids.<name>] tables"
+            + ("" if comparison == "baselines" else f' with comparison = "{comparison}"')
+            + ")"
+        )
+    unknown = [n for n in only or [] if n not in grids]
     if unknown:
-        raise ConfigError(f"--only {unknown[0]!r}: unknown grid for env {env!r}; allowed: {', '.join(exp.grids)}")
+        raise ConfigError(f"--only {unknown[0]!r}: unknown grid for env {env!r}; allowed: {', '.join(grids)}")
     if seeds is not None and seeds < 1:
         raise ConfigError(f"--seeds {seeds}: must be >= 1")
     seed_list = tuple(range(seeds)) if seeds is not None else exp.seeds
     children = []
-    for name, grid in exp.grids.items():
+    for name, grid in grids.items():
         if only and name not in only:
             continue
         source = f"{exp.source}: [{env}.grids.{name}] "

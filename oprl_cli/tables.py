@@ -14,7 +14,7 @@ import io
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,150 +25,14 @@ from scipy import stats
 
 from envs.mo import is_mo
 from oprl_cli import paper
-from oprl_cli.config import RunConfig, expand, from_toml
+from oprl_cli.ablation import ablation_table, plot_balancer
+from oprl_cli.collect import MISSING, Cell, Collected, collect, fmt_ci
+from oprl_cli.config import ConfigError, RunConfig, from_toml
 from oprl_cli.registry import env_info, make_env
 from oprl_cli.runner import experiment_name
 from oprl_cli.tracking import Tracker
 
-MISSING = "—"
-RUN_COLUMNS = (
-    "run_id",
-    "run_name",
-    "status",
-    "scheme",
-    "setting",
-    "seed",
-    "budget",
-    "config_hash",
-    "start_time",
-    "env_steps",
-    "wall_s",
-    "sps",
-)
 FORMATS = ("markdown", "csv", "latex")
-
-
-# --- runs in the store ---------------------------------------------------------------------------
-
-
-def runs_frame(tracker: Tracker, env: str, budget: str | None = None, status: str | None = "FINISHED") -> pd.DataFrame:
-    """One row per child run of `env`: tags, wall time, env steps/s and every `eval/` metric."""
-    rows = []
-    for run in tracker.search_runs(experiment_name(env)):
-        tags, metrics = run.data.tags, run.data.metrics
-        if "config_hash" not in tags:  # a sweep's parent run
-            continue
-        if budget and tags.get("budget") != budget or status and run.info.status != status:
-            continue
-        row = {
-            "run_id": run.info.run_id,
-            "run_name": run.info.run_name,
-            "status": run.info.status,
-            "scheme": tags.get("scheme"),
-            "setting": tags.get("setting"),
-            "seed": int(tags.get("seed", -1)),
-            "budget": tags.get("budget"),
-            "config_hash": tags["config_hash"],
-            "start_time": run.info.start_time,
-            "env_steps": int(tags.get("env_steps", 0)),
-            "wall_s": round(metrics.get("perf/wall_seconds", float("nan")), 1),
-            "sps": round(metrics.get("perf/mean_sps", float("nan"))),
-        }
-        row.update({k.removeprefix("eval/"): v for k, v in sorted(metrics.items()) if k.startswith("eval/")})
-        rows.append(row)
-    if not rows:
-        return pd.DataFrame(columns=list(RUN_COLUMNS))
-    return pd.DataFrame(rows).sort_values(["scheme", "setting", "seed"]).reset_index(drop=True)
-
-
-def summary_frame(runs: pd.DataFrame, objectives: tuple[str, ...]) -> pd.DataFrame:
-    """Mean, min and max over seeds of each objective's greedy count, per scheme and setting."""
-    cols = [o for o in objectives if o in runs.columns]
-    out = runs.groupby(["scheme", "setting"])[cols].agg(["mean", "min", "max"])
-    out.columns = [f"{o} {stat}" for o, stat in out.columns]
-    out.insert(0, "seeds", runs.groupby(["scheme", "setting"]).size())
-    return out.reset_index()
-
-
-# --- statistics ----------------------------------------------------------------------------------
-
-
-def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
-    """Mean and half-width of the Student-t confidence interval (nan half-width for one value)."""
-    x = np.asarray(values, dtype=float)
-    if len(x) == 0:
-        return float("nan"), float("nan")
-    if len(x) == 1:
-        return float(x[0]), float("nan")
-    half = stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
-    return float(x.mean()), float(half)
-
-
-def fmt_ci(values: Sequence[float]) -> str:
-    if len(values) == 0:
-        return MISSING
-    mean, half = mean_ci(values)
-    return f"{mean:.2f}" if math.isnan(half) else f"{mean:.2f} ± {half:.2f}"
-
-
-# --- the expected children and the runs found for them --------------------------------------------
-
-
-@dataclass
-class Cell:
-    """One (grid, setting): its expected configs and the FINISHED runs found for them."""
-
-    grid: str
-    setting: str
-    configs: list[RunConfig]
-    runs: pd.DataFrame
-
-    @property
-    def missing(self) -> list[str]:
-        found = set(self.runs["config_hash"]) if len(self.runs) else set()
-        return [c.run_name for c in self.configs if c.config_hash not in found]
-
-    def values(self, metric: str) -> list[float]:
-        return [] if metric not in self.runs else [v for v in self.runs[metric].tolist() if not pd.isna(v)]
-
-
-@dataclass
-class Collected:
-    env: str
-    budget: str
-    cells: dict[tuple[str, str], Cell]
-    notes: list[str] = field(default_factory=list)
-
-    def cell(self, grid: str, setting: str) -> Cell | None:
-        return self.cells.get((grid, setting))
-
-    def grid(self, grid: str) -> list[Cell]:
-        return [c for (g, _), c in self.cells.items() if g == grid]
-
-
-def collect(
-    tracker: Tracker,
-    env: str,
-    budget: str,
-    experiments: Path | None = None,
-    overrides: dict[str, Any] | None = None,
-) -> Collected:
-    """Match the env's expanded grids against the FINISHED runs (the newest run per config hash)."""
-    runs = runs_frame(tracker, env, budget)
-    if len(runs):
-        runs = runs.sort_values("start_time").drop_duplicates("config_hash", keep="last")
-    cells: dict[tuple[str, str], Cell] = {}
-    for grid, cfg in expand(env, budget, experiments=experiments, overrides=overrides):
-        key = (grid, cfg.setting)
-        cell = cells.setdefault(key, Cell(grid, cfg.setting, [], runs.iloc[0:0]))
-        cell.configs.append(cfg)
-    for cell in cells.values():
-        hashes = {c.config_hash for c in cell.configs}
-        cell.runs = runs[runs["config_hash"].isin(hashes)] if len(runs) else runs
-    out = Collected(env, budget, cells)
-    for cell in cells.values():
-        out.notes.extend(f"missing run: {name}" for name in cell.missing)
-    return out
 
 
 # --- charging & delivery: Tables I, II, the baselines, Figs. 6 and 7 --------------------------------
@@ -494,14 +358,46 @@ def delivery_tables(tracker: Tracker, budget: str, out: Path, experiments: Path 
         out / "fig6b.png",
     )
     maps = plot_policy_maps(tracker, col, out / "fig7.png")
+    notes = list(col.notes)
+    ablation = _ablation(tracker, col, experiments)
+    if ablation is not None:
+        tables["ablation"] = (
+            "Ablation of OP-RL's fixes (issue 16): greedy evaluation and the learned weights, mean ± 95% CI over seeds",
+            ablation_table(tracker, ablation),
+        )
+        notes += ablation.notes
+    balanced = plot_balancer(
+        tracker,
+        col.grid("oprl") + (list(ablation.cells.values()) if ablation else []),
+        out / "balancer.png",
+        "charges",
+        "battery",
+    )
     figures = {
         "fig6a.png": "Fig. 6a: training deliveries per episode, OP-RL vs main-only gammas (mean and 95% CI band over seeds)",
         "fig6b.png": "Fig. 6b: training deliveries per episode, OP-RL vs fixed weights",
         "fig7.png": "Fig. 7 analogue: greedy action per cell at battery 18, 10, 4 (package 2 showing, 1 charge so far); "
         + "; ".join(maps),
     }
+    if balanced:
+        figures["balancer.png"] = (
+            "OP-RL's balancer over training (seed 0 of each configuration: " + balanced + "): the Pareto-only share "
+            "of the ordered pairs, the largest logit gap, and w_charges at the buffer's charges by battery"
+        )
     provenance = _provenance(tracker, col)
-    return TableSet("delivery", budget, tables, figures, col.notes, provenance)
+    return TableSet("delivery", budget, tables, figures, notes, provenance)
+
+
+def _ablation(tracker: Tracker, baselines: Collected, experiments: Path | None) -> Collected | None:
+    """The ablation grids' runs, when the experiments file has such grids and one that is not also a
+    baseline (the ablation's all-fixes grid is the `oprl` grid) has runs."""
+    try:
+        found = collect(tracker, baselines.env, baselines.budget, experiments, comparison="ablation")
+    except ConfigError:  # no ablation grids in this experiments file
+        return None
+    shared = {c.config_hash for cell in baselines.cells.values() for c in cell.configs}
+    ran = {h for cell in found.cells.values() if len(cell.runs) for h in cell.runs["config_hash"]}
+    return found if ran - shared else None
 
 
 # --- Doom: Table III, the baselines, Figs. 8 and 10 -------------------------------------------------

@@ -230,6 +230,10 @@ class Tracker:
         with tempfile.TemporaryDirectory() as tmp:
             return Path(self.client.download_artifacts(run_id, path, tmp)).read_text()
 
+    def metric_keys(self, run_id: str) -> list[str]:
+        """The keys of every metric the run logged."""
+        return sorted(self.client.get_run(run_id).data.metrics)
+
     def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]:
         """(step, value) of every point of a metric."""
         return [(m.step, m.value) for m in self.client.get_metric_history(run_id, key)]

@@ -143,28 +143,26 @@ def test_every_hashed_setting_is_in_the_hash_baseline():
     assert not missing, f"add {missing} to oprl_cli/hash_baseline.json at the value that reproduces the old behaviour"
 
 
-def test_hashes_of_the_runs_already_in_the_stores_are_kept():
-    """Known answers, computed before the fixed baseline replaced the live defaults: the committed
-    tables' runs are still found by their hashes."""
-    assert RunConfig().config_hash == "5f0d461e2be97373"
-    assert resolve("delivery", "paper", {}, EXPERIMENTS).config_hash == "25681296cc3e1ae2"
+BEFORE_FIXES = {"discount_ticks": False, "delivery.tight_bounds": False, "scheme.oprl.policy_waits": False}
+"""The behaviour before issue 16's fixes (experiments.toml's `before-fixes` grid)."""
 
 
-def test_a_new_oprl_default_moves_oprl_hashes_only_and_its_old_value_gives_the_old_hash_back():
-    oprl = {"scheme.name": "oprl"}
-    new = resolve("delivery", "paper", oprl, EXPERIMENTS).config_hash
-    assert new != "427b4de5ad0c179e"  # made before policy_waits became the default
-    old = resolve("delivery", "paper", {**oprl, "scheme.oprl.policy_waits": False}, EXPERIMENTS).config_hash
-    assert old == "427b4de5ad0c179e"  # the runs made then are that configuration's runs
-    # main-only never reads scheme.oprl.*: Doom's defaults set scheme.oprl.capacity = 500 for every run,
-    # and a main-only Doom run keeps the hash it had before the new OP-RL defaults
+def test_the_settings_before_the_fixes_give_back_the_hashes_of_the_runs_made_then():
+    """Known answers, computed before the fixes became defaults: those runs are that configuration's."""
+    assert resolve("delivery", "paper", BEFORE_FIXES, EXPERIMENTS).config_hash == "25681296cc3e1ae2"
+    oprl = {**BEFORE_FIXES, "scheme.name": "oprl"}
+    assert resolve("delivery", "paper", oprl, EXPERIMENTS).config_hash == "427b4de5ad0c179e"
+    assert resolve("delivery", "paper", {"scheme.name": "oprl"}, EXPERIMENTS).config_hash != "427b4de5ad0c179e"
+    # a Doom main-only run reads none of them (no OP-RL settings; Doom reports no ticks): its hash stays,
+    # although Doom's defaults set scheme.oprl.capacity = 500 for every run
     assert resolve("doom", "medium", {}, EXPERIMENTS).config_hash == "cf883583c07a586d"
 
 
 def test_a_stored_config_without_a_newer_setting_keeps_the_behaviour_it_ran_with():
     cfg = resolve("delivery", "paper", {"scheme.name": "oprl"}, EXPERIMENTS)
     data = tomllib.loads(cfg.to_toml())
-    del data["scheme"]["oprl"]["policy_waits"]  # a config.toml written before the setting existed
+    # a config.toml written before the settings existed
+    del data["scheme"]["oprl"]["policy_waits"], data["discount_ticks"], data["delivery"]["tight_bounds"]
     old = from_toml(tomli_w.dumps(data))
     assert old.scheme.oprl.policy_waits is False and old.config_hash == "427b4de5ad0c179e"
     assert from_toml(cfg.to_toml()) == cfg

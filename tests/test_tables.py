@@ -9,7 +9,8 @@ from typer.testing import CliRunner
 
 from oprl_cli import paper
 from oprl_cli.cli import app
-from oprl_cli.tables import MISSING, delivery_tables, mean_ci, write
+from oprl_cli.collect import MISSING, mean_ci
+from oprl_cli.tables import delivery_tables, write
 from oprl_cli.tracking import Tracker
 
 
@@ -69,7 +70,7 @@ def test_tables_structure_paper_columns_and_provenance(swept):
     readme = (tmp / "results" / "delivery" / "README.md").read_text()
     assert "## Provenance" in readme and "latest sweep run" in readme and "git commits of the runs" in readme
     assert {f.name for f in files} == {"table1.csv", "table2.csv", "baselines.csv", "README.md"}
-    for fig in ("fig6a.png", "fig6b.png", "fig7.png"):
+    for fig in ("fig6a.png", "fig6b.png", "fig7.png", "balancer.png"):
         assert (tmp / "results" / "delivery" / fig).stat().st_size > 10_000
 
 
@@ -92,7 +93,25 @@ def test_table_cli_writes_results_in_each_format(swept, tmp_path):
         )
         assert result.exit_code == 0, result.output
         assert (tmp_path / "delivery" / f"table1.{ext}").exists()
-    assert "Table I" in result.output and "Table II" in result.output and "wrote 4 files and 3 figures" in result.output
+    assert "Table I" in result.output and "Table II" in result.output and "wrote 4 files and 4 figures" in result.output
     assert "exact optimum (DP)" in (tmp_path / "delivery" / "table1.tex").read_text()
     bad = CliRunner().invoke(app, ["table", "--format", "docx", "--tracking-uri", store])
     assert bad.exit_code == 2
+
+
+def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure(swept, tmp_path):
+    _, path, store = swept
+    argv = ["compare", "ablation", "--budget", "tiny", "--only", "before-fixes", "--workers", "1"]
+    result = CliRunner().invoke(app, [*argv, "--tracking-uri", store, "--experiments", str(path)])
+    assert result.exit_code == 0, result.output
+    assert "1 finished (0 of them resumed), 0 skipped" in " ".join(result.output.split())
+    ts = delivery_tables(Tracker(store), "tiny", tmp_path, path)
+    table = ts.tables["ablation"][1].set_index("configuration")
+    assert table.index.tolist() == ["before-fixes", "policy-waits", "discount-ticks", "tight-bounds", "all-fixes"]
+    # all-fixes is the baselines' OP-RL grid: its run is the one the baseline sweep made
+    assert table["seeds"].tolist() == [1, 0, 0, 0, 1]
+    assert (
+        table.loc["before-fixes", "largest logit gap"] != MISSING and table.loc["policy-waits", "deliveries"] == MISSING
+    )
+    assert "missing run: delivery__oprl__M12-K6__s0 (ablation grid tight-bounds)" in ts.notes
+    assert (tmp_path / "balancer.png").stat().st_size > 10_000 and "before-fixes" in ts.figures["balancer.png"]

@@ -1,0 +1,99 @@
+"""The ablation of OP-RL's fixes (issue 16) and the balancer's diagnostics over training, from the runs.
+
+`oprl compare ablation` runs the grids of experiments.toml marked `comparison = "ablation"` (OP-RL before
+the fixes, each fix alone, all of them); `oprl table` then writes `ablation.md` and `balancer.png` beside
+the env's other tables. Everything is read from MLflow: greedy evaluation (`eval/`), the per-iteration
+`balancer/` metrics of `balance/diagnostics.py`, and the greedy trace (`eval_trace.csv`).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from oprl_cli.collect import MISSING, Cell, Collected, fmt_ci
+from oprl_cli.tracking import Tracker
+
+LOW_BATTERY = 9
+"""Table II's "charging at low battery": a charge taken with at most this much battery left."""
+
+
+def _history_max(tracker: Tracker, run_id: str, key: str) -> float:
+    return max((value for _, value in tracker.metric_history(run_id, key)), default=float("nan"))
+
+
+def _greedy_charge_weights(tracker: Tracker, run_id: str, capacity: int) -> tuple[float, float]:
+    """Mean w_charges over the greedy episodes' charges taken at battery <= LOW_BATTERY, and at full battery
+    (a bump on the station: the battery after the step is the capacity and was at least capacity - 1)."""
+    text = tracker.download_text(run_id, "eval_trace.csv")
+    if text is None:
+        return float("nan"), float("nan")
+    trace = pd.read_csv(io.StringIO(text))
+    charges = trace[trace["r_charges"] > 0]
+    # the trace's `battery` is the state before the step (the decision's battery)
+    low = charges[charges["battery"] <= LOW_BATTERY]["w_charges"]
+    full = charges[charges["battery"] >= capacity - 1]["w_charges"]
+    return (float(low.mean()) if len(low) else math.nan), (float(full.mean()) if len(full) else math.nan)
+
+
+def _fmt(values: list[float]) -> str:
+    values = [v for v in values if not math.isnan(v)]
+    return fmt_ci(values) if values else MISSING
+
+
+def ablation_table(tracker: Tracker, col: Collected) -> pd.DataFrame:
+    """One row per ablation grid: greedy deliveries and charges, the weights at greedy charges, and the
+    largest logit gap over training (mean ± 95% CI over seeds)."""
+    rows = []
+    for cell in col.cells.values():
+        ids = list(cell.runs["run_id"]) if len(cell.runs) else []
+        capacity = cell.configs[0].delivery.capacity
+        weights = [_greedy_charge_weights(tracker, run_id, capacity) for run_id in ids]
+        rows.append(
+            {
+                "configuration": cell.grid,
+                "seeds": len(ids),
+                "deliveries": fmt_ci(cell.values("deliveries")),
+                "charges": fmt_ci(cell.values("charges")),
+                f"w_c at charges, battery <= {LOW_BATTERY}": _fmt([w[0] for w in weights]),
+                "w_c at charges, full battery": _fmt([w[1] for w in weights]),
+                "largest logit gap": _fmt([_history_max(tracker, r, "balancer/logit_gap_max") for r in ids]),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def plot_balancer(tracker: Tracker, cells: list[Cell], path: Path, objective: str, feature: str) -> str | None:
+    """Per cell (one line each, seed 0's run): ordered pairs by clause, the largest logit gap, and the weight
+    of `objective` at its rewarded steps per bin of `feature`, over env steps. None when no run has them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [(c.grid, c.runs.sort_values("seed").iloc[0]["run_id"]) for c in cells if len(c.runs)]
+    if not runs:
+        return None
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for label, run_id in runs:
+        history = {k: np.asarray(tracker.metric_history(run_id, k)).reshape(-1, 2) for k in tracker.metric_keys(run_id)}
+        pareto, absolute = history.get("balancer/pairs_pareto_only"), history.get("balancer/pairs_absolute")
+        if pareto is not None and absolute is not None and len(pareto) == len(absolute):
+            axes[0].plot(pareto[:, 0], pareto[:, 1] / np.maximum(pareto[:, 1] + absolute[:, 1], 1), label=label)
+        if "balancer/logit_gap_max" in history:
+            axes[1].plot(*history["balancer/logit_gap_max"].T, label=label)
+        for key in sorted(k for k in history if k.startswith(f"balancer/w_{objective}/{feature}_")):
+            axes[2].plot(*history[key].T, label=f"{label}: {key.rsplit('/', 1)[1]}")
+    axes[0].set(title="Pareto-only share of the ordered pairs", xlabel="env steps")
+    axes[1].set(title="largest logit gap (softmax saturates past ~20)", xlabel="env steps")
+    axes[2].set(title=f"w_{objective} at its rewarded steps, by {feature}", xlabel="env steps", ylim=(-0.02, 1.02))
+    for ax in axes:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return ", ".join(label for label, _ in runs)
