@@ -261,8 +261,11 @@ class OPRLConfig:
     2017 assume 0.1); 0 is the paper's eq. (9)."""
     weight_decay: float = 0.0
     """Adam's L2 weight decay on the weight net's parameters."""
-    refit: bool = False
-    """Re-initialise the weight net (and its optimiser) at every WeightUpdate instead of warm-starting."""
+    refit: bool = True
+    """Re-initialise the weight net (and its optimiser) at every WeightUpdate instead of warm-starting:
+    chosen by measurement (README, "OP-RL's balancing"): warm-started, the logit gaps grew to 27 and the
+    weights collapsed to main-only; refitted they stayed at 5-8 (label noise 0.1 and held-out early
+    stopping did not bound them; weight decay 0.01 did, with slower learning). False: warm start."""
     holdout: float = 0.0
     """Share of the ordered pairs held out to stop each WeightUpdate early once their loss stops
     improving (0: always `weight_updates` steps)."""

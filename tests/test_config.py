@@ -85,7 +85,7 @@ def test_unknown_key_suggests_the_closest():
 def test_unknown_env_and_budget():
     with pytest.raises(ConfigError, match="unknown env 'doom2'; allowed: delivery"):
         resolve("doom2", "quick", {}, EXPERIMENTS)
-    with pytest.raises(ConfigError, match="unknown budget 'huge' for env 'delivery'; allowed: quick, paper"):
+    with pytest.raises(ConfigError, match="unknown budget 'huge' for env 'delivery'; allowed: quick, medium, paper"):
         resolve("delivery", "huge", {}, EXPERIMENTS)
 
 
@@ -143,7 +143,12 @@ def test_every_hashed_setting_is_in_the_hash_baseline():
     assert not missing, f"add {missing} to oprl_cli/hash_baseline.json at the value that reproduces the old behaviour"
 
 
-BEFORE_FIXES = {"discount_ticks": False, "delivery.tight_bounds": False, "scheme.oprl.policy_waits": False}
+BEFORE_FIXES = {
+    "discount_ticks": False,
+    "delivery.tight_bounds": False,
+    "scheme.oprl.policy_waits": False,
+    "scheme.oprl.refit": False,
+}
 """The behaviour before issue 16's fixes (experiments.toml's `before-fixes` grid)."""
 
 
@@ -162,7 +167,8 @@ def test_a_stored_config_without_a_newer_setting_keeps_the_behaviour_it_ran_with
     cfg = resolve("delivery", "paper", {"scheme.name": "oprl"}, EXPERIMENTS)
     data = tomllib.loads(cfg.to_toml())
     # a config.toml written before the settings existed
-    del data["scheme"]["oprl"]["policy_waits"], data["discount_ticks"], data["delivery"]["tight_bounds"]
+    del data["scheme"]["oprl"]["policy_waits"], data["scheme"]["oprl"]["refit"]
+    del data["discount_ticks"], data["delivery"]["tight_bounds"]
     old = from_toml(tomli_w.dumps(data))
     assert old.scheme.oprl.policy_waits is False and old.config_hash == "427b4de5ad0c179e"
     assert from_toml(cfg.to_toml()) == cfg

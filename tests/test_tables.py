@@ -107,9 +107,17 @@ def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure
     assert "1 finished (0 of them resumed), 0 skipped" in " ".join(result.output.split())
     ts = delivery_tables(Tracker(store), "tiny", tmp_path, path)
     table = ts.tables["ablation"][1].set_index("configuration")
-    assert table.index.tolist() == ["before-fixes", "policy-waits", "discount-ticks", "tight-bounds", "all-fixes"]
+    assert table.index.tolist() == [
+        "before-fixes",
+        "policy-waits",
+        "discount-ticks",
+        "tight-bounds",
+        "refit",
+        "all-but-refit",
+        "all-fixes",
+    ]
     # all-fixes is the baselines' OP-RL grid: its run is the one the baseline sweep made
-    assert table["seeds"].tolist() == [1, 0, 0, 0, 1]
+    assert table["seeds"].tolist() == [1, 0, 0, 0, 0, 0, 1]
     assert (
         table.loc["before-fixes", "largest logit gap"] != MISSING and table.loc["policy-waits", "deliveries"] == MISSING
     )
