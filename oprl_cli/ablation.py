@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -86,7 +87,8 @@ def plot_balancer(tracker: Tracker, cells: list[Cell], path: Path, objective: st
             axes[0].plot(pareto[:, 0], pareto[:, 1] / np.maximum(pareto[:, 1] + absolute[:, 1], 1), label=label)
         if "balancer/logit_gap_max" in history:
             axes[1].plot(*history["balancer/logit_gap_max"].T, label=label)
-        for key in sorted(k for k in history if k.startswith(f"balancer/w_{objective}/{feature}_")):
+        bins = [k for k in history if k.startswith(f"balancer/w_{objective}/{feature}_")]
+        for key in sorted(bins, key=lambda k: float(re.match(r"-?[^-]+", k.rsplit("_", 1)[1])[0])):  # by low edge
             axes[2].plot(*history[key].T, label=f"{label}: {key.rsplit('/', 1)[1]}")
     axes[0].set(title="Pareto-only share of the ordered pairs", xlabel="env steps")
     axes[1].set(title="largest logit gap (softmax saturates past ~20)", xlabel="env steps")
