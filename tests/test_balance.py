@@ -157,7 +157,10 @@ def test_the_balancer_alone_recovers_charging_at_low_battery_from_scripted_traje
     env = ChargingDeliveryEnv()
     info = env_info(env)
     assert info.state_feature == "battery"
-    scheme = make_scheme(SchemeConfig(name="oprl", oprl=OPRLConfig(capacity=60, retain=10)), info, rng)
+    # 400 fitting steps: at the default 200 the fit on this buffer has not yet separated the batteries
+    # (seed 0: w_c 0.05 at battery 0-5 after 200 steps, 0.93 after 400)
+    oprl = OPRLConfig(capacity=60, retain=10, weight_updates=400)
+    scheme = make_scheme(SchemeConfig(name="oprl", oprl=oprl), info, rng)
     episodes = []
     for _ in range(60):
         charge_below, farm_after = int(rng.choice([2, 4, 6, 8, 10])), int(rng.choice([0, 1, 2, 4, 8, 99, 99, 99]))
