@@ -19,6 +19,7 @@ from envs.doom.env import ACTION_NAMES, DoomDefendLineAcidEnv
 from envs.doom.render import preview, save_png
 from envs.doom.scenario import Scenario, build, generate
 from envs.doom.scripted import ScriptedAgent, play, steer
+from oprl_cli.config import TICKING_ENVS
 
 A = {name: i for i, name in enumerate(ACTION_NAMES)}
 # An empty, harmless arena for the item rules: no monsters, no acid.
@@ -144,6 +145,9 @@ def test_start_health_and_ammo(cache):
     obs, info = env.reset(seed=0)
     assert obs["features"][:2].tolist() == [20, 5]
     assert (info["health"], info["ammo"]) == (20, 5)
+    *_, info = env.step(0)
+    # Doom steps take one frame-skipped tick each: no `ticks`, so discount_ticks is not Doom's (TICKING_ENVS)
+    assert "ticks" not in info and "doom" not in TICKING_ENVS
     env.close()
 
 

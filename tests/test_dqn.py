@@ -6,6 +6,7 @@ import torch
 from conftest import tiny
 
 from oprl_cli.buffers import ReplaySamples
+from oprl_cli.config import TICKING_ENVS
 from oprl_cli.registry import make_env
 from oprl_cli.trainer import build, train
 
@@ -33,7 +34,7 @@ def test_a_step_that_took_six_ticks_discounts_the_next_state_by_gamma_to_the_six
     *_, info = env.step(3)  # right: onto (0, 1), an ordinary step
     assert info["ticks"] == 1
     *_, info = env.step(3)  # onto the station (0, 2): a charge
-    assert info["ticks"] == 1 + cfg.delivery.charge_ticks == 6
+    assert info["ticks"] == 1 + cfg.delivery.charge_ticks == 6 and "delivery" in TICKING_ENVS
     _, scheme, dqn = build(cfg)
     obs, next_obs = torch.tensor([[1.0, 28, 8, 0]]), torch.tensor([[2.0, 30, 8, 1]])
     with torch.no_grad():
