@@ -30,10 +30,7 @@ def _history_max(tracker: Tracker, run_id: str, key: str) -> float:
 def _greedy_charge_weights(tracker: Tracker, run_id: str, capacity: int) -> tuple[float, float]:
     """Mean w_charges over the greedy episodes' charges taken at battery <= LOW_BATTERY, and at full battery
     (a bump on the station: the battery after the step is the capacity and was at least capacity - 1)."""
-    text = tracker.download_text(run_id, "eval_trace.csv")
-    if text is None:
-        return float("nan"), float("nan")
-    trace = pd.read_csv(io.StringIO(text))
+    trace = pd.read_csv(io.StringIO(tracker.download_text(run_id, "eval_trace.csv")))  # every FINISHED run has it
     charges = trace[trace["r_charges"] > 0]
     # the trace's `battery` is the state before the step (the decision's battery)
     low = charges[charges["battery"] <= LOW_BATTERY]["w_charges"]
