@@ -162,24 +162,24 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
     steps = 0
     # fill the learner's storage with real transitions until an update is due
     while True:
-        actions = learner.act(obs, steps)
+        actions = learner.act([obs], [steps])[0]
         step = venv.step(actions)
-        learner.observe(obs, actions, step)
+        learner.observe(0, obs, actions, step)
         obs = step.obs
         before, steps = steps, steps + cfg.n_envs
-        if learner.updates_due(before, steps) and (cfg.learner != "dqn" or steps >= 5_000):
+        if learner.updates_due(0, before, steps) and (cfg.learner != "dqn" or steps >= 5_000):
             break
     times = []
     for _ in range(repeats):
-        batch = learner.next_batch()
+        batch = learner.next_batch(0)
         start = time.perf_counter()
-        learner.update(batch, scheme)
+        learner.update({0: batch}, [scheme])
         times.append(time.perf_counter() - start)
         if cfg.learner == "a2c":  # a fresh rollout for the next timing
-            while not learner.updates_due(0, 0):
-                actions = learner.act(obs, steps)
+            while not learner.updates_due(0, 0, 0):
+                actions = learner.act([obs], [steps])[0]
                 step = venv.step(actions)
-                learner.observe(obs, actions, step)
+                learner.observe(0, obs, actions, step)
                 obs = step.obs
     venv.close()
     if cfg.learner == "a2c":

@@ -1,6 +1,10 @@
 """Transition storage for learners. Rewards are stored as VECTORS, one column per objective
 (as morl-baselines' `common/buffer.py` does): OP-RL's weights change between iterations, so the
-scalar reward is computed at learning time with the current weights, never at storage time."""
+scalar reward is computed at learning time with the current weights, never at storage time.
+
+The replay has a leading MEMBER axis (population training, ARCHITECTURE.md): member m's transitions live
+in row m of every array, each member has its own write position, and a batch gathers each member's own
+indices. One member's state is the same dict a single run saves, so checkpoints do not depend on P."""
 
 from __future__ import annotations
 
@@ -11,6 +15,8 @@ import torch
 
 
 class ReplaySamples(NamedTuple):
+    """A batch; with a population, every field has a leading member axis ([P, batch, ...])."""
+
     obs: torch.Tensor
     actions: torch.Tensor
     rewards: torch.Tensor
@@ -22,46 +28,49 @@ class ReplaySamples(NamedTuple):
     """Time steps the action took (the TD target discounts s' by gamma^ticks)."""
 
 
+FIELDS = ReplaySamples._fields
+
+
 class ReplayBuffer:
-    """Fixed-capacity ring buffer of (s, a, r_vec, s', terminated, ticks)."""
+    """Fixed-capacity ring buffers of (s, a, r_vec, s', terminated, ticks), one per member."""
 
-    def __init__(self, capacity: int, obs_shape: tuple[int, ...], reward_dim: int):
-        self.capacity = capacity
-        self.obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
-        self.next_obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
-        self.actions = np.zeros(capacity, dtype=np.int64)
-        self.rewards = np.zeros((capacity, reward_dim), dtype=np.float32)
-        self.terminated = np.zeros(capacity, dtype=np.float32)
-        self.ticks = np.ones(capacity, dtype=np.float32)  # ones: a checkpoint saved without ticks loads as before
-        self.pos = 0
-        self.size = 0
+    def __init__(self, capacity: int, obs_shape: tuple[int, ...], reward_dim: int, members: int = 1):
+        self.capacity, self.members = capacity, members
+        self.obs = np.zeros((members, capacity, *obs_shape), dtype=np.float32)
+        self.next_obs = np.zeros((members, capacity, *obs_shape), dtype=np.float32)
+        self.actions = np.zeros((members, capacity), dtype=np.int64)
+        self.rewards = np.zeros((members, capacity, reward_dim), dtype=np.float32)
+        self.terminated = np.zeros((members, capacity), dtype=np.float32)
+        self.ticks = np.ones((members, capacity), dtype=np.float32)  # ones: a checkpoint without ticks loads
+        self.pos = np.zeros(members, dtype=np.int64)
+        self.size = np.zeros(members, dtype=np.int64)
 
-    def add(self, obs, actions, rewards, next_obs, terminated, ticks) -> None:
-        """Add one transition per env (leading axis = envs)."""
-        for i in range(len(actions)):
-            p = self.pos
-            self.obs[p], self.next_obs[p] = obs[i], next_obs[i]
-            self.actions[p], self.rewards[p], self.terminated[p] = actions[i], rewards[i], terminated[i]
-            self.ticks[p] = ticks[i]
-            self.pos = (p + 1) % self.capacity
-            self.size = min(self.size + 1, self.capacity)
+    def add(self, member: int, obs, actions, rewards, next_obs, terminated, ticks) -> None:
+        """Add one transition per env (leading axis = envs) to `member`'s buffer."""
+        n = len(actions)
+        rows = (self.pos[member] + np.arange(n)) % self.capacity
+        self.obs[member, rows], self.next_obs[member, rows] = obs, next_obs
+        self.actions[member, rows], self.rewards[member, rows] = actions, rewards
+        self.terminated[member, rows], self.ticks[member, rows] = terminated, ticks
+        self.pos[member] = (self.pos[member] + n) % self.capacity
+        self.size[member] = min(self.size[member] + n, self.capacity)
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> ReplaySamples:
-        idx = rng.integers(0, self.size, size=batch_size)
-        return ReplaySamples(
-            torch.from_numpy(self.obs[idx]),
-            torch.from_numpy(self.actions[idx]),
-            torch.from_numpy(self.rewards[idx]),
-            torch.from_numpy(self.next_obs[idx]),
-            torch.from_numpy(self.terminated[idx]),
-            torch.from_numpy(self.ticks[idx]),
-        )
+    def indices(self, member: int, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """`member`'s batch indices, drawn from its own RNG (the same draws as a single run's)."""
+        return rng.integers(0, self.size[member], size=batch_size)
 
-    def state_dict(self) -> dict[str, object]:
-        return {
-            k: getattr(self, k) for k in ("obs", "next_obs", "actions", "rewards", "terminated", "ticks", "pos", "size")
-        }
+    def gather(self, idx: np.ndarray, members: np.ndarray | None = None) -> ReplaySamples:
+        """The batch of `idx` [P', batch] for `members` (default: all, in order): fields [P', batch, ...]."""
+        rows = (np.arange(self.members) if members is None else members)[:, None]
+        return ReplaySamples(*(torch.from_numpy(getattr(self, f)[rows, idx]) for f in FIELDS))
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
-        for key, value in state.items():
-            setattr(self, key, value)
+    def member_state(self, member: int) -> dict[str, object]:
+        state: dict[str, object] = {f: getattr(self, f)[member].copy() for f in FIELDS}
+        state.update(pos=int(self.pos[member]), size=int(self.size[member]))
+        return state
+
+    def load_member_state(self, member: int, state: dict[str, object]) -> None:
+        for f in FIELDS:
+            if f in state:
+                getattr(self, f)[member] = state[f]
+        self.pos[member], self.size[member] = state["pos"], state["size"]

@@ -304,6 +304,14 @@ def compare(
         ),
     ] = None,
     cpus_per_child: Annotated[float, typer.Option(help="ray: CPUs reserved for each child run.")] = 1.0,
+    population: Annotated[
+        int,
+        typer.Option(
+            help="Most children trained together in one process as a population (DQN on vector observations; "
+            "A2C/Doom children always run alone); 1 = every child alone.",
+            show_default=True,
+        ),
+    ] = 64,
     tracking_uri: TrackingUri = None,
     experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
 ) -> None:
@@ -319,6 +327,8 @@ def compare(
         raise fail(f"unknown --backend {backend!r}; allowed: {', '.join(BACKENDS)}")
     if workers is not None and workers < 1:
         raise fail(f"--workers {workers}: must be >= 1")
+    if population < 1:
+        raise fail(f"--population {population}: must be >= 1")
     if backend == "ray" and workers is not None:
         raise fail("--workers is for the local backend; with --backend ray set --cpus-per-child")
     try:
@@ -344,7 +354,7 @@ def compare(
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with Live(display, console=console, refresh_per_second=4, transient=False):
-            result = run_sweep(what, env, budget, children, tracker, runner, command, display.on_event)
+            result = run_sweep(what, env, budget, children, tracker, runner, command, display.on_event, population)
     except KeyboardInterrupt:
         raise fail(
             "interrupted: running children saved a checkpoint and are KILLED, the sweep run too; "

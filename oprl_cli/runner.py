@@ -21,7 +21,16 @@ from oprl_cli.balance import has_network
 from oprl_cli.config import CheckpointConfig, ConfigError, RunConfig, from_toml
 from oprl_cli.registry import make_env
 from oprl_cli.tracking import PARENT_TAG, PROCESS_DIED, RunHandle, Tracker
-from oprl_cli.trainer import EvalResult, Interrupted, ProgressFn, build, evaluate, train
+from oprl_cli.trainer import (
+    EvalResult,
+    Interrupted,
+    MemberSpec,
+    ProgressFn,
+    TrainResult,
+    build,
+    evaluate,
+    train_population,
+)
 
 
 def experiment_name(env: str) -> str:
@@ -141,8 +150,86 @@ def execute(
 ) -> RunOutcome:
     """Train `cfg` as one MLflow run; the run ends FINISHED, FAILED (error tagged) or KILLED (checkpoint
     saved). With `resume_run_id`, continue that run from its newest readable checkpoint (or from the start
-    when it had none), in the same MLflow run."""
+    when it had none), in the same MLflow run. A population of one (`execute_population`); its error is raised."""
+    (outcome,) = execute_population(
+        [PopulationRun(cfg, progress, resume_run_id)], tracker, command, parent_run_id, notify
+    )
+    if isinstance(outcome, BaseException):
+        raise outcome
+    return outcome
+
+
+@dataclass
+class PopulationRun:
+    """One member of `execute_population`: its settings, its progress callback, the run it resumes."""
+
+    cfg: RunConfig
+    progress: ProgressFn | None = None
+    resume_run_id: str | None = None
+
+
+def execute_population(
+    runs: list[PopulationRun],
+    tracker: Tracker,
+    command: str,
+    parent_run_id: str | None = None,
+    notify: Callable[[str], None] | None = None,
+) -> list[RunOutcome | BaseException]:
+    """Train `runs` as one population (trainer.train_population), each its own MLflow run with the params,
+    tags, artifacts, evaluation and checkpoints a single run has. A member that fails ends FAILED alone and
+    is returned as its exception. Interrupted (SIGINT/SIGTERM), every member's checkpoint is saved, every
+    run ends KILLED and `Interrupted` is raised."""
     notify = notify or (lambda message: None)
+    opened: list[tuple[RunHandle, RunCheckpointer, dict[str, Any] | None]] = []
+    try:
+        for run in runs:
+            opened.append(_open_run(run.cfg, tracker, command, parent_run_id, run.resume_run_id, notify))
+    except BaseException:
+        for handle, _, _ in opened:
+            handle.finish("KILLED")
+        raise
+    specs = [
+        MemberSpec(run.cfg, handle.log_metrics, run.progress, ckpt, state)
+        for run, (handle, ckpt, state) in zip(runs, opened, strict=True)
+    ]
+    try:
+        results = train_population(specs)
+    except KeyboardInterrupt as exc:
+        for handle, _, _ in opened:
+            if isinstance(exc, Interrupted):
+                exc.run_id = handle.run_id  # the loop saved a checkpoint and flushed just before
+            else:
+                handle.drop_pending()  # stopped at an arbitrary point: keep the store at the last checkpoint
+            handle.finish("KILLED")
+        raise
+    except BaseException as exc:
+        for handle, _, _ in opened:
+            _fail(handle, exc)
+        raise
+    outcomes: list[RunOutcome | BaseException] = []
+    for run, (handle, ckpt, _), result in zip(runs, opened, results, strict=True):
+        if isinstance(result, BaseException):
+            _fail(handle, result)
+            outcomes.append(result)
+            continue
+        try:
+            outcomes.append(_finish_run(run.cfg, handle, ckpt, result))
+        except Exception as exc:  # noqa: BLE001 -- this member's artifacts failed; the others still finish
+            _fail(handle, exc)
+            outcomes.append(exc)
+    return outcomes
+
+
+def _open_run(
+    cfg: RunConfig,
+    tracker: Tracker,
+    command: str,
+    parent_run_id: str | None,
+    resume_run_id: str | None,
+    notify: Callable[[str], None],
+) -> tuple[RunHandle, RunCheckpointer, dict[str, Any] | None]:
+    """Create the run (params, tags, config.toml, command.txt), or reopen `resume_run_id` with the state of
+    its newest readable checkpoint."""
     loaded = None
     if resume_run_id:
         _, run = tracker.open_run(resume_run_id)
@@ -186,44 +273,42 @@ def execute(
         )
         directory = tracker.checkpoint_dir(handle.run_id)
         handle.set_tags({"checkpoint_dir": str(directory)})
-    checkpointer = RunCheckpointer(cfg.checkpoint, directory, handle)
-    try:
-        if not resume_run_id:
+        try:
             handle.log_text(cfg.to_toml(), "config.toml")
             handle.log_text(command + "\n", "command.txt")
-        result = train(cfg, handle.log_metrics, progress, checkpointer, loaded.state if loaded else None)
-        handle.log_torch(result.learner.policy_state(), "policy.pt")
-        if has_network(result.scheme):
-            handle.log_torch(result.scheme.net.state_dict(), "weight_net.pt")
-        _log_evaluation(handle, result.evaluation, result.env_steps, "eval_trace.csv")
-        handle.log_metrics(
-            {
-                "perf/wall_seconds": result.wall_seconds,
-                "perf/mean_sps": result.env_steps / result.wall_seconds,
-                # this process's peak so far (a sweep worker runs several children one after the other)
-                "perf/peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            },
-            result.env_steps,
-        )
-        handle.set_tags({"env_steps": str(result.env_steps)})
-        handle.finish("FINISHED")
-        checkpoint.remove(directory)  # a finished run keeps policy.pt and weight_net.pt; checkpoints can be big
-    except KeyboardInterrupt as exc:
-        if isinstance(exc, Interrupted):
-            exc.run_id = handle.run_id  # the loop saved a checkpoint and flushed just before
-        else:
-            handle.drop_pending()  # stopped at an arbitrary point: keep the store at the last checkpoint
-        handle.finish("KILLED")
-        raise
-    except BaseException as exc:
-        # points after the newest checkpoint are not sent: a resume would log them again
-        handle.drop_pending()
-        handle.set_tags({"error": f"{type(exc).__name__}: {exc}"})
-        handle.finish("FAILED")
-        raise
+        except BaseException as exc:
+            _fail(handle, exc)
+            raise
+    return handle, RunCheckpointer(cfg.checkpoint, directory, handle), loaded.state if loaded else None
+
+
+def _finish_run(cfg: RunConfig, handle: RunHandle, ckpt: RunCheckpointer, result: TrainResult) -> RunOutcome:
+    handle.log_torch(result.policy_state(), "policy.pt")
+    if has_network(result.scheme):
+        handle.log_torch(result.scheme.net.state_dict(), "weight_net.pt")
+    _log_evaluation(handle, result.evaluation, result.env_steps, "eval_trace.csv")
+    handle.log_metrics(
+        {
+            "perf/wall_seconds": result.wall_seconds,
+            "perf/mean_sps": result.env_steps / result.wall_seconds,
+            # this process's peak so far (a sweep worker runs several children one after the other)
+            "perf/peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        },
+        result.env_steps,
+    )
+    handle.set_tags({"env_steps": str(result.env_steps)})
+    handle.finish("FINISHED")
+    checkpoint.remove(ckpt.directory)  # a finished run keeps policy.pt and weight_net.pt; checkpoints can be big
     return RunOutcome(
         handle.run_id, cfg.run_name, result.env_steps, result.episodes, result.wall_seconds, result.evaluation
     )
+
+
+def _fail(handle: RunHandle, exc: BaseException) -> None:
+    """Points after the newest checkpoint are not sent (a resume would log them again); the error is tagged."""
+    handle.drop_pending()
+    handle.set_tags({"error": f"{type(exc).__name__}: {exc}"})
+    handle.finish("FAILED")
 
 
 def _relog_if_missing(tracker: Tracker, handle: RunHandle, points: list[tuple[str, float, int, int]]) -> None:
@@ -249,7 +334,7 @@ def evaluate_run(
                 f"--record: env {cfg.env!r} cannot render frames (render modes: {', '.join(modes) or 'none'})"
             )
     info, scheme, learner = build(cfg)
-    learner.load_policy_state(tracker.download_torch(run_id, "policy.pt"))
+    learner.load_policy_state(0, tracker.download_torch(run_id, "policy.pt"))
     if has_network(scheme):
         scheme.net.load_state_dict(tracker.download_torch(run_id, "weight_net.pt"))
     evaluation = evaluate(cfg, info, learner, scheme, episodes, record=record)

@@ -27,8 +27,9 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from oprl_cli.config import ConfigError, RunConfig, from_toml
-from oprl_cli.runner import execute, experiment_name, resumable
+from oprl_cli.runner import PopulationRun, execute_population, experiment_name, resumable
 from oprl_cli.tracking import Tracker, is_remote
+from oprl_cli.trainer import population_key
 
 Event = dict[str, Any]
 """A message from a child: {"run": name, "kind": "start" | "progress", ...progress fields}."""
@@ -58,17 +59,65 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0))
 
 
-def run_child(payload: dict[str, Any], events: Any) -> ChildResult:
-    """Run one child in a worker process (a top-level function, so spawn can pickle it)."""
-    cfg = from_toml(payload["config"])
-    # torch threads are operational (not in the config hash): never more than the CPUs this child has
-    cfg = dataclasses.replace(cfg, torch_threads=min(cfg.torch_threads, max(1, int(payload.get("cpus", 1)))))
-    name = cfg.run_name
+def run_child(payload: dict[str, Any], events: Any) -> list[ChildResult]:
+    """Run one payload in a worker process (a top-level function, so spawn can pickle it): its members
+    (children) as one population, or a lone child; one result per member."""
+    members = payload["members"]
+    cfgs = []
+    for member in members:
+        cfg = from_toml(member["config"])
+        # torch threads are operational (not in the config hash): never more than the CPUs this child has
+        cfgs.append(dataclasses.replace(cfg, torch_threads=min(cfg.torch_threads, max(1, int(payload.get("cpus", 1))))))
     # several children share this machine: pinning their env workers would stack them on the first cores
     os.environ["OPRL_PIN_ENV_WORKERS"] = "1" if payload.get("pin", False) else "0"
-    events.put(
-        {"run": name, "kind": "start", "total_steps": cfg.total_steps, "pid": os.getpid(), "host": socket.gethostname()}
-    )
+    runs = []
+    for cfg, member in zip(cfgs, members, strict=True):
+        events.put(
+            {
+                "run": cfg.run_name,
+                "kind": "start",
+                "total_steps": cfg.total_steps,
+                "pid": os.getpid(),
+                "host": socket.gethostname(),
+            }
+        )
+        runs.append(PopulationRun(cfg, _progress_events(events, cfg.run_name), member.get("resume_run_id")))
+    start = time.perf_counter()
+    try:
+        tracker = Tracker(payload["tracking_uri"])
+        outcomes = execute_population(runs, tracker, payload["command"], payload["parent_run_id"])
+    except KeyboardInterrupt as exc:  # SIGINT/SIGTERM: every member saved a checkpoint and ended KILLED
+        wall = time.perf_counter() - start
+        return [
+            ChildResult(c.run_name, m["grid"], "KILLED", None, str(exc), wall)
+            for c, m in zip(cfgs, members, strict=True)
+        ]
+    except Exception as exc:  # recorded FAILED with its error by execute_population; the sweep goes on
+        error, wall = f"{type(exc).__name__}: {exc}", time.perf_counter() - start
+        return [
+            ChildResult(c.run_name, m["grid"], "FAILED", error=error, wall_seconds=wall)
+            for c, m in zip(cfgs, members, strict=True)
+        ]
+    results = []
+    for cfg, member, outcome in zip(cfgs, members, outcomes, strict=True):
+        if isinstance(outcome, BaseException):
+            error = f"{type(outcome).__name__}: {outcome}"
+            results.append(ChildResult(cfg.run_name, member["grid"], "FAILED", error=error))
+        else:
+            results.append(
+                ChildResult(
+                    cfg.run_name,
+                    member["grid"],
+                    "FINISHED",
+                    outcome.run_id,
+                    wall_seconds=outcome.wall_seconds,
+                    resumed=member.get("resume_run_id") is not None,
+                )
+            )
+    return results
+
+
+def _progress_events(events: Any, name: str) -> Callable[[dict[str, Any]], None]:
     last = [0.0]
 
     def progress(p: dict[str, Any]) -> None:
@@ -77,32 +126,12 @@ def run_child(payload: dict[str, Any], events: Any) -> ChildResult:
             events.put({"run": name, "kind": "progress", **p})
             last[0] = now
 
-    start = time.perf_counter()
-    try:
-        tracker = Tracker(payload["tracking_uri"])
-        outcome = execute(
-            cfg, tracker, payload["command"], payload["parent_run_id"], progress, payload.get("resume_run_id")
-        )
-    except KeyboardInterrupt as exc:  # SIGINT/SIGTERM: execute saved a checkpoint and ended the run KILLED
-        return ChildResult(
-            name, payload["grid"], "KILLED", getattr(exc, "run_id", None), str(exc), time.perf_counter() - start
-        )
-    except Exception as exc:  # recorded FAILED with its error by execute; the sweep goes on
-        return ChildResult(
-            name,
-            payload["grid"],
-            "FAILED",
-            error=f"{type(exc).__name__}: {exc}",
-            wall_seconds=time.perf_counter() - start,
-        )
-    return ChildResult(
-        name,
-        payload["grid"],
-        "FINISHED",
-        outcome.run_id,
-        wall_seconds=outcome.wall_seconds,
-        resumed=payload.get("resume_run_id") is not None,
-    )
+    return progress
+
+
+def payload_names(payload: dict[str, Any]) -> list[tuple[str, str]]:
+    """(run name, grid) of each member of a payload."""
+    return [(from_toml(m["config"]).run_name, m["grid"]) for m in payload["members"]]
 
 
 class Backend(Protocol):
@@ -144,10 +173,10 @@ def _slot_process(conn: Any) -> None:
         if payload is None:
             return
         try:
-            result = run_child(payload, events)
-        except KeyboardInterrupt:  # interrupted before its run existed
-            result = ChildResult(from_toml(payload["config"]).run_name, payload["grid"], "KILLED", error="interrupted")
-        events.put({"kind": "result", "result": result})
+            results = run_child(payload, events)
+        except KeyboardInterrupt:  # interrupted before its runs existed
+            results = [ChildResult(n, g, "KILLED", error="interrupted") for n, g in payload_names(payload)]
+        events.put({"kind": "result", "results": results})
 
 
 @dataclass
@@ -242,7 +271,7 @@ class LocalBackend:
                     slots.append(slot)
                     if not self._assign(slot, queue):  # a worker that dies at once: fail the child, not loop
                         slots.remove(slot)
-                        yield self._died(queue.pop(0), slot.proc.exitcode)
+                        yield from self._died(queue.pop(0), slot.proc.exitcode)
                 busy = {s.conn: s for s in slots if s.payload is not None}
                 for conn in mp_connection.wait(list(busy), timeout=0.2):
                     slot = busy[conn]
@@ -251,14 +280,14 @@ class LocalBackend:
                             message = conn.recv()
                             if message.get("kind") == "result":
                                 slot.payload = None
-                                yield message["result"]
+                                yield from message["results"]
                                 break
                             on_event(message)
                     except Exception:  # EOF: the worker died (its pipe closed, or a message was cut off)
                         slot.proc.join()
                         slots.remove(slot)
                         conn.close()
-                        yield self._died(slot.payload, slot.proc.exitcode)
+                        yield from self._died(slot.payload, slot.proc.exitcode)
                 if interrupted and time.monotonic() > deadline:
                     for slot in slots:
                         slot.proc.kill()
@@ -272,10 +301,11 @@ class LocalBackend:
             raise KeyboardInterrupt
 
     @staticmethod
-    def _died(payload: dict[str, Any], exitcode: int | None) -> ChildResult:
-        name = from_toml(payload["config"]).run_name
+    def _died(payload: dict[str, Any], exitcode: int | None) -> list[ChildResult]:
+        """Every member of a payload whose process died (a population dies whole; a rerun resumes each)."""
         how = f"killed by signal {-exitcode}" if exitcode and exitcode < 0 else f"exit code {exitcode}"
-        return ChildResult(name, payload["grid"], "FAILED", error=f"child process died ({how}) before reporting")
+        error = f"child process died ({how}) before reporting"
+        return [ChildResult(name, grid, "FAILED", error=error) for name, grid in payload_names(payload)]
 
 
 RAY_INSTALL_HINT = "--backend ray needs Ray, an optional extra: pip install -e '.[ray]' (or pip install 'ray>=2.52')"
@@ -345,7 +375,7 @@ class _RayEvents:
         self.actor.put_nowait.remote(event)
 
 
-def _ray_child(payload: dict[str, Any], actor: Any) -> ChildResult:
+def _ray_child(payload: dict[str, Any], actor: Any) -> list[ChildResult]:
     """A Ray task: one child run, with at most as many torch threads as CPUs reserved for it."""
     return run_child(payload, _RayEvents(actor))
 
@@ -429,11 +459,12 @@ class RayBackend:
                 for ref in done:
                     payload = pending.pop(ref)
                     try:
-                        yield ray.get(ref)
+                        results = ray.get(ref)
                     except ray.exceptions.RayError as exc:  # the worker died (killed, node lost, out of memory)
-                        name = from_toml(payload["config"]).run_name
                         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-                        yield ChildResult(name, payload["grid"], "FAILED", error=f"{type(exc).__name__}: {first}")
+                        error = f"{type(exc).__name__}: {first}"
+                        results = [ChildResult(n, g, "FAILED", error=error) for n, g in payload_names(payload)]
+                    yield from results
             _drain_ray(events, on_event)
         finally:
             for ref in pending:  # interrupted: KeyboardInterrupt inside each task, which ends its run KILLED
@@ -508,8 +539,10 @@ def run_sweep(
     backend: Backend,
     command: str,
     on_event: Callable[[Event], None] = lambda e: None,
+    population: int = 1,
 ) -> SweepResult:
-    """Run (or complete) a sweep: parent run first, FINISHED children skipped, the rest in the backend."""
+    """Run (or complete) a sweep: parent run first, FINISHED children skipped, the rest in the backend,
+    packed into populations of at most `population` children where they can share one (pack_populations)."""
     start = time.perf_counter()
     states = child_states(tracker, env)
     parent = tracker.start_run(
@@ -524,13 +557,14 @@ def run_sweep(
         },
         {
             "workers": backend.workers,
+            "population": population,
             "seeds": sorted({c.cfg.seed for c in children}),
             "grids": sorted({c.grid for c in children}),
             **backend.info,
         },
     )
     results: list[ChildResult] = []
-    payloads = []
+    members: list[tuple[RunConfig, dict[str, Any]]] = []
     for child in children:
         what, run_id = states.get(child.cfg.config_hash, ("new", None))
         if what in ("finished", "running"):
@@ -538,18 +572,20 @@ def run_sweep(
             results.append(ChildResult(child.cfg.run_name, child.grid, "SKIPPED", run_id, note))
             on_event({"run": child.cfg.run_name, "kind": "skipped"})
             continue
-        payloads.append(
-            {
-                "config": child.cfg.to_toml(),
-                "grid": child.grid,
-                "parent_run_id": parent.run_id,
-                "tracking_uri": tracker.uri,
-                "command": command,
-                "resume_run_id": run_id if what == "resume" else None,
-            }
+        members.append(
+            (
+                child.cfg,
+                {
+                    "config": child.cfg.to_toml(),
+                    "grid": child.grid,
+                    "resume_run_id": run_id if what == "resume" else None,
+                },
+            )
         )
-    resumed = sum(p["resume_run_id"] is not None for p in payloads)
-    parent.set_tags({"resumed_children": str(resumed)})
+    common = {"parent_run_id": parent.run_id, "tracking_uri": tracker.uri, "command": command}
+    payloads = [{**common, "members": pack} for pack in pack_populations(members, population, backend.workers)]
+    resumed = sum(m["resume_run_id"] is not None for _, m in members)
+    parent.set_tags({"resumed_children": str(resumed), "populations": str(len(payloads))})
     try:
         for result in backend.run(payloads, on_event):
             results.append(result)
@@ -569,6 +605,27 @@ def run_sweep(
     )
     parent.finish("FAILED" if any(r.status == "FAILED" for r in results) else "FINISHED")
     return SweepResult(parent.run_id, results, wall)
+
+
+def pack_populations(
+    members: list[tuple[RunConfig, dict[str, Any]]], cap: int, workers: int
+) -> list[list[dict[str, Any]]]:
+    """Children that can train as one population (the same `trainer.population_key`) in packs of at most
+    `cap`, at least one pack per worker when there are enough of them (one population process per usable
+    core), dealt round-robin so each pack mixes the grids (OP-RL members spread their WeightUpdates).
+    Children without a key (A2C) and everything when `cap` is 1 run alone."""
+    groups: dict[Any, list[dict[str, Any]]] = {}
+    packs: list[list[dict[str, Any]]] = []
+    for cfg, member in members:
+        key = population_key(cfg) if cap > 1 else None
+        if key is None:
+            packs.append([member])
+        else:
+            groups.setdefault(key, []).append(member)
+    for group in groups.values():
+        n = max(-(-len(group) // cap), min(workers, len(group)))
+        packs.extend(group[i::n] for i in range(n))
+    return packs
 
 
 def _close_orphans(tracker: Tracker, env: str, parent_run_id: str) -> None:

@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import torch
 from scipy import stats
 
 from envs.mo import is_mo
@@ -207,14 +206,13 @@ def policy_map(
 
     cfg = from_toml(tracker.download_text(run_id, "config.toml"))
     _, _, learner = build(cfg)
-    learner.load_policy_state(tracker.download_torch(run_id, "policy.pt"))
+    learner.load_policy_state(0, tracker.download_torch(run_id, "policy.pt"))
     d = cfg.delivery
     pkg_cell = d.packages[package][0] * d.size + d.packages[package][1]
     obs = np.array(
         [[cell, b, pkg_cell, charges] for b in batteries for cell in range(d.size * d.size)], dtype=np.float32
     )
-    with torch.no_grad():
-        actions = learner.q(torch.from_numpy(obs)).argmax(-1).numpy()
+    actions = learner.act([obs], [None])[0]
     return actions.reshape(len(batteries), d.size, d.size)
 
 

@@ -25,18 +25,18 @@ from oprl_cli import obs as obs_util
 from oprl_cli.balance import RewardScheme, Trajectory, has_network, make_scheme
 from oprl_cli.config import RunConfig
 from oprl_cli.learners.a2c import A2C
-from oprl_cli.learners.dqn import DQN
+from oprl_cli.learners.base import Learner, SingleMember
+from oprl_cli.learners.dqn import DQN, DQNMember
+from oprl_cli.learners.networks import QNetwork
 from oprl_cli.registry import EnvInfo, env_info, make_env
 from oprl_cli.vec_env import make_vec_env
-
-Learner = DQN | A2C
 
 LogFn = Callable[[dict[str, float], int], None]
 ProgressFn = Callable[[dict[str, Any]], None]
 
 
 class Checkpointer(Protocol):
-    """Where the loop's full state goes (runner.RunCheckpointer writes files and flushes the run's metrics)."""
+    """Where a member's full state goes (runner.RunCheckpointer writes files and flushes the run's metrics)."""
 
     def due(self, env_steps: int) -> bool: ...
 
@@ -90,13 +90,6 @@ def _check_finite(values: dict[str, float], env_steps: int) -> None:
         raise Diverged(f"non-finite {named} at env step {env_steps}")
 
 
-def _check_parameters(modules: dict[str, torch.nn.Module], env_steps: int) -> None:
-    for name, module in modules.items():
-        for pname, param in module.named_parameters():
-            if not torch.isfinite(param).all():
-                raise Diverged(f"non-finite parameter {name}.{pname} at env step {env_steps}")
-
-
 @dataclass
 class EvalResult:
     metrics: dict[str, float]
@@ -116,22 +109,65 @@ class TrainResult:
     learner: Learner
     scheme: RewardScheme
     evaluation: EvalResult
+    member: int = 0
+    """This run's member of `learner` (a population trains several runs in one learner)."""
+
+    def policy_state(self) -> dict[str, torch.Tensor]:
+        return self.learner.policy_state(self.member)
+
+
+def population_key(cfg: RunConfig) -> tuple[Any, ...] | None:
+    """Runs with the same key can train as one population; None for a run that trains alone (A2C, image
+    observations: their cost is arithmetic, not op dispatch)."""
+    if cfg.learner != "dqn":
+        return None
+    d = cfg.dqn
+    return (cfg.env, cfg.n_envs, d.buffer_size, d.batch_size, tuple(d.hidden), cfg.torch_threads)
 
 
 def build(cfg: RunConfig) -> tuple[EnvInfo, RewardScheme, Learner]:
-    """Seed torch and build the scheme and the learner for `cfg` (also used by `oprl eval`)."""
-    torch.set_num_threads(cfg.torch_threads)
-    torch.manual_seed(cfg.seed)
-    probe = make_env(cfg)
+    """Seed torch and build the scheme and the learner (a population of one) for `cfg` (also `oprl eval`)."""
+    info, schemes, learner, _ = build_population([cfg])
+    return info, schemes[0], learner
+
+
+def build_population(cfgs: list[RunConfig]) -> tuple[EnvInfo, list[RewardScheme], Learner, list[torch.Tensor]]:
+    """Each member built as a single run builds it: torch seeded with its seed, its scheme (OP-RL's weight
+    net draws from torch's RNG), then its Q-network. Returns also each member's torch RNG state after that
+    (a population keeps one per member; a population of one uses torch's global RNG as it goes)."""
+    torch.set_num_threads(cfgs[0].torch_threads)
+    probe = make_env(cfgs[0])
     info = env_info(probe)
     probe.close()
-    scheme = make_scheme(cfg.scheme, info, np.random.default_rng([cfg.seed, 1]))
-    if cfg.learner == "a2c":
-        learner: Learner = A2C(cfg.a2c, info, cfg.gamma, cfg.n_envs, cfg.discount_ticks)
+    schemes, inits, rngs = [], [], []
+    for i, cfg in enumerate(cfgs):
+        mine = info if i == 0 else member_info(cfg)
+        torch.manual_seed(cfg.seed)
+        schemes.append(make_scheme(cfg.scheme, mine, np.random.default_rng([cfg.seed, 1])))
+        if cfg.learner == "dqn":
+            inits.append(DQNMember(
+                cfg.dqn, cfg.gamma, cfg.total_steps, np.random.default_rng([cfg.seed, 0]), cfg.discount_ticks,
+                QNetwork(mine.observation_space, int(info.action_space.n), cfg.dqn.hidden),
+            ))  # fmt: skip
+        rngs.append(torch.get_rng_state())
+    if cfgs[0].learner == "a2c":
+        if len(cfgs) > 1:
+            raise ValueError("A2C trains one run per process (population_key is None for it)")
+        cfg = cfgs[0]
+        learner: Learner = SingleMember(A2C(cfg.a2c, info, cfg.gamma, cfg.n_envs, cfg.discount_ticks))
     else:
-        rng = np.random.default_rng([cfg.seed, 0])
-        learner = DQN(cfg.dqn, info, cfg.gamma, cfg.total_steps, rng, cfg.discount_ticks)
-    return info, scheme, learner
+        learner = DQN(inits, info)
+    return info, schemes, learner, rngs
+
+
+def member_info(cfg: RunConfig) -> EnvInfo:
+    """The env info of one member: the members of a population share shapes, not necessarily bounds
+    (e.g. delivery.tight_bounds changes the charges feature's range)."""
+    probe = make_env(cfg)
+    try:
+        return env_info(probe)
+    finally:
+        probe.close()
 
 
 class _Episode:
@@ -176,18 +212,114 @@ class _Clock:
     def __init__(self) -> None:
         self.spent = dict.fromkeys(self.PHASES, 0.0)
         self.last = time.perf_counter()
+        self.reported: dict[str, float] | None = None
 
     def lap(self, phase: str) -> None:
         now = time.perf_counter()
         self.spent[phase] += now - self.last
         self.last = now
+        self.reported = None
 
     def shares(self) -> dict[str, float]:
-        """`perf/share_<phase>`: the fraction of the loop's time since the last call, per phase."""
-        total = sum(self.spent.values()) or 1.0
-        out = {f"perf/share_{k}": v / total for k, v in self.spent.items()}
-        self.spent = dict.fromkeys(self.PHASES, 0.0)
-        return out
+        """`perf/share_<phase>`: the fraction of the loop's time since the last call, per phase (the same
+        figures for every member that reports before the next lap: they share the loop)."""
+        if self.reported is None:
+            total = sum(self.spent.values()) or 1.0
+            self.reported = {f"perf/share_{k}": v / total for k, v in self.spent.items()}
+            self.spent = dict.fromkeys(self.PHASES, 0.0)
+        return self.reported
+
+
+@dataclass
+class MemberSpec:
+    """One run of a population: its settings and where its metrics, progress and checkpoints go."""
+
+    cfg: RunConfig
+    log: LogFn | None = None
+    progress: ProgressFn | None = None
+    checkpointer: Checkpointer | None = None
+    resume: dict[str, Any] | None = None
+
+
+class _Member:
+    """THE trainer state of one member (everything but its learner slice): set up, saved and restored here
+    only. `snapshot` is what a checkpoint holds, `restore` continues from one."""
+
+    def __init__(self, index: int, spec: MemberSpec, info: EnvInfo, scheme: RewardScheme, torch_rng: torch.Tensor):
+        self.index, self.spec, self.cfg, self.scheme = index, spec, spec.cfg, scheme
+        self.log: LogFn = spec.log or (lambda metrics, step: None)
+        self.torch_rng = torch_rng
+        self.venv = make_vec_env(self.cfg)
+        self.obs, _ = self.venv.reset(seed=self.cfg.seed)
+        self.empty_obs = obs_util.index(self.obs, slice(0, 0))
+        self.running = [_Episode(info.reward_dim) for _ in range(self.cfg.n_envs)]
+        self.recent_main: deque[float] = deque(maxlen=20)
+        self.window: dict[str, list[float]] = {}
+        self.env_steps = self.episodes = self.last_log_steps = 0
+        self.last_log_time = self.last_progress = time.perf_counter()
+        self.error: BaseException | None = None
+        self.due = 0
+
+    @property
+    def active(self) -> bool:
+        return self.error is None and self.env_steps < self.cfg.total_steps
+
+    def snapshot(self, learner: Learner, solo: bool) -> dict[str, Any]:
+        self.check_parameters(learner)  # never save a diverged state as the latest checkpoint
+        return {
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "last_log_steps": self.last_log_steps,
+            "recent_main": list(self.recent_main),
+            "window": self.window,
+            "learner": learner.member_state(self.index),
+            "scheme": self.scheme.state_dict(),
+            "torch_rng": torch.get_rng_state() if solo else self.torch_rng,
+            "envs": self.venv.snapshot(),
+            "obs": self.obs,
+            "running": self.running,
+        }
+
+    def restore(self, state: dict[str, Any], learner: Learner, solo: bool) -> None:
+        learner.load_member_state(self.index, state["learner"])
+        self.scheme.load_state_dict(state["scheme"])
+        if solo:
+            torch.set_rng_state(state["torch_rng"])
+        self.torch_rng = state["torch_rng"]
+        self.env_steps, self.episodes = state["env_steps"], state["episodes"]
+        self.last_log_steps = state["last_log_steps"]
+        self.recent_main.extend(state["recent_main"])
+        self.window = state["window"]
+        if state["envs"] is not None and self.venv.restore(state["envs"]):
+            self.obs, self.running = state["obs"], state["running"]
+        else:
+            fresh = int(np.random.SeedSequence([self.cfg.seed, self.env_steps]).generate_state(1)[0] % 2**31)
+            self.obs, _ = self.venv.reset(seed=fresh)
+            learner.restart_episodes(self.index)
+
+    def check_parameters(self, learner: Learner) -> None:
+        bad = learner.bad_parameter(self.index)
+        if bad is not None:
+            raise Diverged(f"non-finite parameter learner.{bad} at env step {self.env_steps}")
+        if has_network(self.scheme):
+            for pname, param in self.scheme.net.named_parameters():
+                if not torch.isfinite(param).all():
+                    raise Diverged(f"non-finite parameter weight_net.{pname} at env step {self.env_steps}")
+
+    @contextmanager
+    def own_torch_rng(self, solo: bool) -> Iterator[None]:
+        """In a population, torch's RNG stream of this member (OP-RL's weight net re-initialisation draws
+        from it), so a member draws what it would draw alone; alone, torch's global stream as it goes."""
+        if solo:
+            yield
+            return
+        outer = torch.get_rng_state()
+        torch.set_rng_state(self.torch_rng)
+        try:
+            yield
+        finally:
+            self.torch_rng = torch.get_rng_state()
+            torch.set_rng_state(outer)
 
 
 def train(
@@ -197,153 +329,187 @@ def train(
     checkpointer: Checkpointer | None = None,
     resume: dict[str, Any] | None = None,
 ) -> TrainResult:
-    """Train `cfg.learner` on `cfg.env` under `cfg.scheme` for `cfg.total_steps` env steps.
+    """Train one run: a population of one (see `train_population`); its error, if any, is raised."""
+    (result,) = train_population([MemberSpec(cfg, log, progress, checkpointer, resume)])
+    if isinstance(result, BaseException):
+        raise result
+    return result
 
-    With `checkpointer`, the loop's full state is saved when it says so, and on SIGINT/SIGTERM before
-    raising `Interrupted`. With `resume` (a saved state), training continues from it: exactly, when the
-    envs could be saved (pure-Python envs such as charging & delivery); envs that cannot be pickled (ViZDoom)
-    start fresh episodes at the resume point, seeded from (seed, env steps), and the unfinished episodes
-    and A2C's unfinished rollout at the checkpoint are dropped.
+
+def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseException]:
+    """Train every member of `specs` for its `total_steps` env steps, in lockstep, in THE loop below.
+
+    Each member has its own envs, scheme, replay rows, RNG streams, target network and optimiser state;
+    their networks are stacked when the learner batches (DQN). A member whose run fails (a deliberate
+    `fail_at_step`, a divergence) stops alone and is returned as its exception; the others go on.
+
+    With a member's `checkpointer`, its full state is saved when it says so, and on SIGINT/SIGTERM before
+    `Interrupted` is raised (every member saved first). With `resume` (a saved state), the member continues
+    from it: exactly, when the envs could be saved (pure-Python envs such as charging & delivery); envs that
+    cannot be pickled (ViZDoom) start fresh episodes at the resume point, seeded from (seed, env steps), and
+    the unfinished episodes and A2C's unfinished rollout at the checkpoint are dropped.
     """
-    log = log or (lambda metrics, step: None)
-    info, scheme, learner = build(cfg)
+    info, schemes, learner, rngs = build_population([s.cfg for s in specs])
+    solo = len(specs) == 1
     names = info.objective_names
-    venv = make_vec_env(cfg)
-    obs, _ = venv.reset(seed=cfg.seed)
-    empty_obs = obs_util.index(obs, slice(0, 0))
-    running = [_Episode(info.reward_dim) for _ in range(cfg.n_envs)]
-    recent_main: deque[float] = deque(maxlen=20)
-    window: dict[str, list[float]] = {}
-    env_steps = episodes = 0
-    last_log_steps = 0
-    if resume is not None:
-        learner.load_state_dict(resume["learner"])
-        scheme.load_state_dict(resume["scheme"])
-        torch.set_rng_state(resume["torch_rng"])
-        env_steps, episodes, last_log_steps = resume["env_steps"], resume["episodes"], resume["last_log_steps"]
-        recent_main.extend(resume["recent_main"])
-        window = resume["window"]
-        if resume["envs"] is not None and venv.restore(resume["envs"]):
-            obs, running = resume["obs"], resume["running"]
-        else:
-            fresh = int(np.random.SeedSequence([cfg.seed, env_steps]).generate_state(1)[0] % 2**31)
-            obs, _ = venv.reset(seed=fresh)
-            learner.restart_episodes()
-    modules = {"learner": learner.net if isinstance(learner, A2C) else learner.q}
-    if has_network(scheme):
-        modules["weight_net"] = scheme.net
-
-    def snapshot() -> dict[str, Any]:
-        _check_parameters(modules, env_steps)  # never save a diverged state as the latest checkpoint
-        return {
-            "env_steps": env_steps,
-            "episodes": episodes,
-            "last_log_steps": last_log_steps,
-            "recent_main": list(recent_main),
-            "window": window,
-            "learner": learner.state_dict(),
-            "scheme": scheme.state_dict(),
-            "torch_rng": torch.get_rng_state(),
-            "envs": venv.snapshot(),
-            "obs": obs,
-            "running": running,
-        }
-
-    start = last_log_time = last_progress = time.perf_counter()
-    clock = _Clock()
+    members: list[_Member] = []
     try:
+        for i, spec in enumerate(specs):
+            members.append(_Member(i, spec, info, schemes[i], rngs[i]))
+            if spec.resume is not None:
+                members[i].restore(spec.resume, learner, solo)
+        start = time.perf_counter()
+        clock = _Clock()
         with _stop_requests() as stop:
-            while env_steps < cfg.total_steps:
-                # 1. act in the envs with the learner's exploring policy
-                actions = learner.act(obs, env_steps)
+            while any(mem.active for mem in members):
+                # 1. act in every member's envs with its exploring policy
+                live = [mem for mem in members if mem.active]
+                actions = learner.act(
+                    [mem.obs for mem in members], [m.env_steps if m.active else None for m in members]
+                )
                 clock.lap("act")
-                step = venv.step(actions)
-                clock.lap("env")
-                learner.observe(obs, actions, step)
-                for i, ep in enumerate(running):
-                    ep.add(obs, i, int(actions[i]), step.rewards[i])
-                obs = step.obs
-                clock.lap("store")
-                before, env_steps = env_steps, env_steps + cfg.n_envs
-                if 0 < cfg.fail_at_step <= env_steps:
-                    raise RuntimeError(f"fail_at_step={cfg.fail_at_step} reached (a deliberate test failure)")
-
-                # 2. finished episodes go to the scheme (OP-RL's trajectory buffer) and to tracking
-                for i in np.flatnonzero(step.terminated | step.truncated):
-                    traj = running[i].finish(empty_obs)
-                    scheme.observe_episode(traj)
-                    totals = traj.rewards.sum(axis=0)
-                    episodes += 1
-                    recent_main.append(float(totals[0]))
-                    ep_metrics = {f"rollout/{n}": float(v) for n, v in zip(names, totals, strict=True)}
-                    ep_metrics["rollout/ep_len"] = float(traj.length)
-                    ep_metrics["rollout/balanced_return"] = _balanced_return(scheme, traj)
-                    log(ep_metrics, env_steps)
-                clock.lap("episodes")
-
-                # 3. balance: OP-RL's WeightUpdate phase once its buffer holds M trajectories
-                if scheme.ready():
-                    balancer = scheme.update()
-                    _check_finite(balancer, env_steps)
-                    _check_parameters({"weight_net": modules["weight_net"]}, env_steps)
-                    log(balancer, env_steps)
-                clock.lap("balance")
-
-                # 4. learn: the learner's own schedule, on batches scalarised with the current weights
+                for mem in live:
+                    _fail_alone(mem, _step_member, mem, learner, actions[mem.index], names, clock, solo)
+                # 4. learn: the learner's own schedule, on batches scalarised with each member's current weights
                 # (a batch drawn while the scheme holds the policy back is dropped: A2C's rollout restarts)
-                for _ in range(learner.updates_due(before, env_steps)):
-                    batch = learner.next_batch()
-                    if not scheme.policy_may_learn():
+                for round_ in range(max((mem.due for mem in live), default=0)):
+                    batches = {}
+                    for mem in live:
+                        if mem.active and mem.due > round_:
+                            batch = learner.next_batch(mem.index)
+                            if mem.scheme.policy_may_learn():
+                                batches[mem.index] = batch
+                    try:
+                        results = learner.update(batches, schemes)
+                    except Exception as exc:  # noqa: BLE001 -- a batched step fails every member in it
+                        for m in batches:
+                            members[m].error = exc
                         continue
-                    metrics = learner.update(batch, scheme)
-                    _check_finite(metrics, env_steps)
-                    for key, value in metrics.items():
-                        window.setdefault(key, []).append(value)
+                    for m, metrics in results.items():
+                        mem = members[m]
+                        _fail_alone(mem, _record, mem, metrics)
                 clock.lap("update")
-
                 # 5. periodic learner metrics, progress and checkpoints
-                now = time.perf_counter()
-                if env_steps - last_log_steps >= cfg.log_interval or env_steps >= cfg.total_steps:
-                    metrics = {k: float(np.mean(v)) for k, v in window.items()}
-                    if isinstance(learner, DQN):
-                        metrics["rollout/epsilon"] = learner.epsilon(env_steps)
-                    metrics["perf/sps"] = (env_steps - last_log_steps) / max(now - last_log_time, 1e-9)
-                    metrics.update(clock.shares())
-                    log(metrics, env_steps)
-                    window = {}
-                    last_log_steps, last_log_time = env_steps, now
-                if progress and (now - last_progress > 0.25 or env_steps >= cfg.total_steps):
-                    main = float(np.mean(recent_main)) if recent_main else 0.0
-                    progress(
-                        {
-                            "env_steps": env_steps,
-                            "total_steps": cfg.total_steps,
-                            "episodes": episodes,
-                            "main": main,
-                            "main_name": names[0],
-                        }
-                    )
-                    last_progress = now
+                for mem in live:
+                    _fail_alone(mem, _report, mem, learner, names, clock)
                 if stop:
-                    if checkpointer is not None:
-                        checkpointer.save(snapshot(), env_steps)
-                    raise Interrupted(stop["signal"], env_steps, checkpointer is not None)
-                if checkpointer is not None and env_steps < cfg.total_steps and checkpointer.due(env_steps):
-                    checkpointer.save(snapshot(), env_steps)
+                    for mem in members:
+                        if mem.error is None and mem.spec.checkpointer is not None:
+                            _save(mem, mem.spec.checkpointer, learner, solo)
+                    saved = all(m.spec.checkpointer is not None for m in members)
+                    raise Interrupted(stop["signal"], max(m.env_steps for m in members), saved)
+                for mem in live:
+                    ckpt = mem.spec.checkpointer
+                    if ckpt is not None and mem.active and ckpt.due(mem.env_steps):
+                        _fail_alone(mem, _save, mem, ckpt, learner, solo)
                 clock.lap("log")
     finally:
-        venv.close()
+        for mem in members:
+            mem.venv.close()
     wall = time.perf_counter() - start
-    _check_parameters(modules, env_steps)
-    evaluation = evaluate(cfg, info, learner, scheme, cfg.eval_episodes)
-    return TrainResult(env_steps, episodes, wall, info, learner, scheme, evaluation)
+    out: list[TrainResult | BaseException] = []
+    for mem in members:
+        if mem.error is None:
+            _fail_alone(mem, mem.check_parameters, learner)
+        if mem.error is not None:
+            out.append(mem.error)
+            continue
+        evaluation = evaluate(mem.cfg, info, learner, mem.scheme, mem.cfg.eval_episodes, member=mem.index)
+        out.append(TrainResult(mem.env_steps, mem.episodes, wall, info, learner, mem.scheme, evaluation, mem.index))
+    return out
+
+
+def _fail_alone(mem: _Member, work: Callable[..., None], *args: Any) -> None:
+    """Run one member's share of an iteration; an error ends that member only (it is its run's error)."""
+    try:
+        work(*args)
+    except Exception as exc:  # noqa: BLE001 -- returned to the member's runner, which records it
+        mem.error = exc
+
+
+def _step_member(mem: _Member, learner: Learner, actions: np.ndarray, names, clock: _Clock, solo: bool) -> None:
+    cfg, scheme = mem.cfg, mem.scheme
+    step = mem.venv.step(actions)
+    clock.lap("env")
+    learner.observe(mem.index, mem.obs, actions, step)
+    for i, ep in enumerate(mem.running):
+        ep.add(mem.obs, i, int(actions[i]), step.rewards[i])
+    mem.obs = step.obs
+    clock.lap("store")
+    before = mem.env_steps
+    mem.env_steps += cfg.n_envs
+    if 0 < cfg.fail_at_step <= mem.env_steps:
+        raise RuntimeError(f"fail_at_step={cfg.fail_at_step} reached (a deliberate test failure)")
+
+    # 2. finished episodes go to the scheme (OP-RL's trajectory buffer) and to tracking
+    for i in np.flatnonzero(step.terminated | step.truncated):
+        traj = mem.running[i].finish(mem.empty_obs)
+        scheme.observe_episode(traj)
+        totals = traj.rewards.sum(axis=0)
+        mem.episodes += 1
+        mem.recent_main.append(float(totals[0]))
+        ep_metrics = {f"rollout/{n}": float(v) for n, v in zip(names, totals, strict=True)}
+        ep_metrics["rollout/ep_len"] = float(traj.length)
+        ep_metrics["rollout/balanced_return"] = _balanced_return(scheme, traj)
+        mem.log(ep_metrics, mem.env_steps)
+    clock.lap("episodes")
+
+    # 3. balance: OP-RL's WeightUpdate phase once its buffer holds M trajectories
+    if scheme.ready():
+        with mem.own_torch_rng(solo):
+            balancer = scheme.update()
+        _check_finite(balancer, mem.env_steps)
+        mem.check_parameters(learner)
+        mem.log(balancer, mem.env_steps)
+    clock.lap("balance")
+    mem.due = learner.updates_due(mem.index, before, mem.env_steps)
+
+
+def _save(mem: _Member, ckpt: Checkpointer, learner: Learner, solo: bool) -> None:
+    ckpt.save(mem.snapshot(learner, solo), mem.env_steps)
+
+
+def _record(mem: _Member, metrics: dict[str, float]) -> None:
+    _check_finite(metrics, mem.env_steps)
+    for key, value in metrics.items():
+        mem.window.setdefault(key, []).append(value)
+
+
+def _report(mem: _Member, learner: Learner, names, clock: _Clock) -> None:
+    cfg, now = mem.cfg, time.perf_counter()
+    if mem.env_steps - mem.last_log_steps >= cfg.log_interval or mem.env_steps >= cfg.total_steps:
+        metrics = {k: float(np.mean(v)) for k, v in mem.window.items()}
+        metrics.update(learner.log_extras(mem.index, mem.env_steps))
+        metrics["perf/sps"] = (mem.env_steps - mem.last_log_steps) / max(now - mem.last_log_time, 1e-9)
+        metrics.update(clock.shares())
+        mem.log(metrics, mem.env_steps)
+        mem.window = {}
+        mem.last_log_steps, mem.last_log_time = mem.env_steps, now
+    if mem.spec.progress and (now - mem.last_progress > 0.25 or mem.env_steps >= cfg.total_steps):
+        main = float(np.mean(mem.recent_main)) if mem.recent_main else 0.0
+        mem.spec.progress(
+            {
+                "env_steps": mem.env_steps,
+                "total_steps": cfg.total_steps,
+                "episodes": mem.episodes,
+                "main": main,
+                "main_name": names[0],
+            }
+        )
+        mem.last_progress = now
 
 
 def evaluate(
-    cfg: RunConfig, info: EnvInfo, learner: Learner, scheme: RewardScheme, episodes: int, record: bool = False
+    cfg: RunConfig,
+    info: EnvInfo,
+    learner: Learner,
+    scheme: RewardScheme,
+    episodes: int,
+    record: bool = False,
+    member: int = 0,
 ) -> EvalResult:
-    """Greedy episodes (no exploration); returns per-objective means, a step-by-step trace and, with
-    `record`, the frames of the first episode."""
+    """Greedy episodes of `learner`'s `member` (no exploration); returns per-objective means, a step-by-step
+    trace and, with `record`, the frames of the first episode."""
     env = make_env(cfg, render_mode="rgb_array" if record else None)
     frames: list[np.ndarray] | None = [] if record else None
     names = info.objective_names
@@ -352,7 +518,7 @@ def evaluate(
     try:
         for episode in range(episodes):
             obs, state = env.reset(seed=cfg.seed + 10_000 + episode)
-            policy = learner.policy()
+            policy = learner.policy(member)
             done, t, ret_w = False, 0, 0.0
             total = np.zeros(info.reward_dim)
             while not done:

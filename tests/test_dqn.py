@@ -5,7 +5,6 @@ import pytest
 import torch
 from conftest import tiny
 
-from oprl_cli.buffers import ReplaySamples
 from oprl_cli.config import TICKING_ENVS
 from oprl_cli.registry import make_env
 from oprl_cli.trainer import build, train
@@ -14,15 +13,15 @@ from oprl_cli.trainer import build, train
 def test_td_target_bootstraps_on_truncation_but_not_termination():
     cfg = tiny(gamma=0.5)
     _, scheme, dqn = build(cfg)
-    obs = torch.tensor([[0.0, 30, 8, 0], [0.0, 30, 8, 0]])
-    next_obs = torch.tensor([[1.0, 29, 8, 0], [1.0, 29, 8, 0]])
-    rewards, ones = torch.tensor([[1.0, 0.0], [1.0, 0.0]]), torch.ones(2)
-    batch = ReplaySamples(obs, torch.tensor([3, 3]), rewards, next_obs, torch.tensor([0.0, 1.0]), ones)
+    obs = np.array([[0.0, 30, 8, 0], [0.0, 30, 8, 0]], np.float32)
+    next_obs = np.array([[1.0, 29, 8, 0], [1.0, 29, 8, 0]], np.float32)
+    rewards, ones = np.array([[1.0, 0.0], [1.0, 0.0]], np.float32), np.ones(2, np.float32)
+    dqn.replay.add(0, obs, np.array([3, 3]), rewards, next_obs, np.array([0.0, 1.0]), ones)
     with torch.no_grad():
-        next_max = dqn.target(next_obs).max(-1).values
-        q = dqn.q(obs)[:, 3]
+        next_max = dqn.target(torch.from_numpy(next_obs)[None]).max(-1).values[0]
+        q = dqn.q(torch.from_numpy(obs)[None])[0, :, 3]
     expected = torch.nn.functional.smooth_l1_loss(q, torch.tensor([1.0 + 0.5 * next_max[0].item(), 1.0]))
-    metrics = dqn.update(batch, scheme)
+    metrics = dqn.update({0: np.array([0, 1])}, [scheme])[0]
     assert abs(metrics["train/loss"] - expected.item()) < 1e-6
 
 
@@ -36,23 +35,23 @@ def test_a_step_that_took_six_ticks_discounts_the_next_state_by_gamma_to_the_six
     *_, info = env.step(3)  # onto the station (0, 2): a charge
     assert info["ticks"] == 1 + cfg.delivery.charge_ticks == 6 and "delivery" in TICKING_ENVS
     _, scheme, dqn = build(cfg)
-    obs, next_obs = torch.tensor([[1.0, 28, 8, 0]]), torch.tensor([[2.0, 30, 8, 1]])
+    obs, next_obs = np.array([[1.0, 28, 8, 0]], np.float32), np.array([[2.0, 30, 8, 1]], np.float32)
     with torch.no_grad():
-        next_max, q = dqn.target(next_obs).max(-1).values.item(), dqn.q(obs)[0, 3].item()
-    for ticks in (1.0, 6.0):
-        batch = ReplaySamples(
-            obs, torch.tensor([3]), torch.tensor([[0.0, 1.0]]), next_obs, torch.zeros(1), torch.tensor([ticks])
-        )
+        next_max = dqn.target(torch.from_numpy(next_obs)[None]).max(-1).values.item()
+        q = dqn.q(torch.from_numpy(obs)[None])[0, 0, 3].item()
+    for row, ticks in enumerate((1.0, 6.0)):
+        dqn.replay.add(0, obs, np.array([3]), np.array([[0.0, 1.0]]), next_obs, np.zeros(1), np.array([ticks]))
         expected = torch.nn.functional.smooth_l1_loss(torch.tensor([q]), torch.tensor([0.5**ticks * next_max]))
-        assert dqn.update(batch, scheme)["train/loss"] == pytest.approx(expected.item(), abs=1e-6)
+        loss = dqn.update({0: np.array([row])}, [scheme])[0]["train/loss"]
+        assert loss == pytest.approx(expected.item(), abs=1e-6)
 
 
 def test_epsilon_decays_linearly_to_a_positive_floor():
     cfg = tiny(total_steps=1000)
     _, _, dqn = build(cfg)
-    assert dqn.epsilon(0) == 1.0
-    assert dqn.epsilon(150) == pytest.approx(1.0 - 0.5 * 0.95)  # half-way through 0.3 * 1000 steps
-    assert dqn.epsilon(10**9) == pytest.approx(cfg.dqn.exploration_final_eps) and cfg.dqn.exploration_final_eps > 0
+    assert dqn.epsilon(0, 0) == 1.0
+    assert dqn.epsilon(0, 150) == pytest.approx(1.0 - 0.5 * 0.95)  # half-way through 0.3 * 1000 steps
+    assert dqn.epsilon(0, 10**9) == pytest.approx(cfg.dqn.exploration_final_eps) and cfg.dqn.exploration_final_eps > 0
 
 
 def test_dqn_learns_the_tiny_game_to_its_dp_optimum():

@@ -197,10 +197,11 @@ def test_a_diverging_loss_fails_the_run_with_the_step_and_the_loss_named(tmp_pat
         checkpoint.load_latest(path.parent)
 
 
-def sweep_cmd(store, experiments, *extra):
+def sweep_cmd(store, experiments, *extra, population=1):
+    """A sweep of lone children (population 1) unless `population` says otherwise."""
     return [
         "compare", "baselines", "--budget", "tiny", "--only", "main", "--workers", "2",
-        "--tracking-uri", store, "--experiments", str(experiments), *extra,
+        "--tracking-uri", store, "--experiments", str(experiments), "--population", str(population), *extra,
     ]  # fmt: skip
 
 
@@ -262,6 +263,30 @@ def test_kill_9_of_one_child_fails_it_alone_and_a_rerun_resumes_it(tmp_path):
     assert "1 finished (1 of them resumed), 2 skipped" in flat(again.stdout)
     assert client.get_run(victim).info.status == "FINISHED"
     assert sorted(by_hash(store).values()) == [["FINISHED"]] * 3
+
+
+def test_kill_9_of_a_population_fails_its_members_only_and_a_rerun_resumes_them(tmp_path):
+    """main (3 children) + oprl (1) on 2 workers: two populations of 2; one is killed with SIGKILL."""
+    experiments, store = checkpointing_sweep(tmp_path)
+    cmd = sweep_cmd(store, experiments, "--only", "oprl", population=8)
+    proc = spawn(*cmd)
+    (victim,) = wait_for(lambda: checkpoints_of(tmp_path / "mlruns")[:1], what="a member's checkpoint")
+    client = MlflowClient(store)
+    pid = int(client.get_run(victim).data.tags["pid"])
+    members = [r for r in all_runs(store)[1] if r.data.tags.get("pid") == str(pid) and "config_hash" in r.data.tags]
+    assert len(members) == 2  # the victim's population: one process, two runs
+    os.kill(pid, signal.SIGKILL)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 1 and "child process died (killed by signal 9)" in flat(err)
+    for run in members:
+        run = client.get_run(run.info.run_id)
+        assert run.info.status == "FAILED" and run.data.tags["oprl.process_died"] == "true"
+    assert sorted(s for v in by_hash(store).values() for s in v) == ["FAILED", "FAILED", "FINISHED", "FINISHED"]
+
+    again = oprl_cli(*cmd, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert "2 finished (2 of them resumed), 2 skipped" in flat(again.stdout)
+    assert sorted(by_hash(store).values()) == [["FINISHED"]] * 4  # resumed in the same runs: no duplicates
 
 
 def test_a_sweep_rerun_resumes_children_left_running_by_a_killed_driver(tmp_path):

@@ -113,6 +113,53 @@ def test_sweep_is_idempotent_and_children_have_the_parent(tmp_path, store):
     assert len([r for r in runs if "config_hash" in r.data.tags]) == 6
 
 
+def child_runs(store):
+    client = MlflowClient(store)
+    runs = client.search_runs([client.get_experiment_by_name("oprl-delivery").experiment_id])
+    return client, {r.info.run_name: r for r in runs if "config_hash" in r.data.tags}
+
+
+def test_a_population_sweep_gives_each_member_the_run_a_lone_child_has(tmp_path):
+    """main, fixed (3 of them) and oprl at seed 0: as one population in one process, and each alone."""
+    extra = {"few": {"scheme": "fixed", "sweep": {"scheme.weights": [[0.9, 0.1], [0.1, 0.9]]}}}
+    children = children_of(tmp_path, ["main", "few", "oprl"], seeds=(0,), extra_grids=extra)
+    packed, alone = (f"sqlite:///{tmp_path / name / 'mlflow.db'}" for name in ("packed", "alone"))
+    first = run_sweep("baselines", "delivery", "tiny", children, Tracker(packed), LocalBackend(1), "t", population=64)
+    run_sweep("baselines", "delivery", "tiny", children, Tracker(alone), LocalBackend(1), "t", population=1)
+    assert [r.status for r in first.results] == ["FINISHED"] * 6
+    client, together = child_runs(packed)
+    _, lone = child_runs(alone)
+    assert together.keys() == lone.keys() and len(together) == 6
+    assert len({r.data.tags["pid"] for r in together.values()}) == 1  # one population process
+    assert len({r.data.tags["pid"] for r in lone.values()}) == 1  # one worker, one child after the other
+    assert client.get_run(first.parent_run_id).data.tags["populations"] == "1"
+    for name, run in together.items():
+        other = lone[name]
+        assert run.data.params == other.data.params and run.data.tags["config_hash"] == other.data.tags["config_hash"]
+        assert run.data.metrics.keys() == other.data.metrics.keys()
+        assert run.data.metrics["train/loss"] == pytest.approx(other.data.metrics["train/loss"], rel=1e-4)
+        files = sorted(a.path for a in client.list_artifacts(run.info.run_id))
+        assert files == sorted(a.path for a in MlflowClient(alone).list_artifacts(other.info.run_id))
+        assert {"config.toml", "policy.pt", "eval_trace.csv"} <= set(files)
+    assert "weight_net.pt" in {a.path for a in client.list_artifacts(together["delivery__oprl__M12-K6__s0"].info.run_id)}
+    again = run_sweep("baselines", "delivery", "tiny", children, Tracker(packed), LocalBackend(1), "t", population=64)
+    assert [r.status for r in again.results] == ["SKIPPED"] * 6
+
+
+def test_children_are_packed_by_what_they_can_share_one_pack_per_worker_at_least():
+    from oprl_cli.sweep import pack_populations
+
+    cfgs = [c for _, c in expand("delivery", "quick", experiments=EXPERIMENTS)]
+    members = [(c, {"name": c.run_name}) for c in cfgs]
+    packs = pack_populations(members, 64, 2)
+    assert [len(p) for p in packs] == [23, 22]
+    assert sorted(m["name"] for p in packs for m in p) == sorted(c.run_name for c in cfgs)
+    assert [len(p) for p in pack_populations(members, 10, 2)] == [9] * 5
+    assert [len(p) for p in pack_populations(members, 1, 2)] == [1] * 45
+    doom = [(c, {}) for _, c in expand("doom", "quick", experiments=EXPERIMENTS)][:4]
+    assert [len(p) for p in pack_populations(doom, 64, 2)] == [1] * 4  # A2C children always run alone
+
+
 def test_a_child_that_raises_is_failed_and_the_others_finish(tmp_path, store):
     broken = {"broken": {"scheme": "main", "set": {"fail_at_step": 50}}}
     children = children_of(tmp_path, ["broken", "oprl"], seeds=(0,), extra_grids=broken)

@@ -55,6 +55,11 @@ class RewardScheme:
                 out[rows] = (w * rewards[rows]).sum(-1)
             return out
 
+    def constant_weights(self) -> torch.Tensor | None:
+        """[reward_dim] weights when they never depend on (s, a) or on training (main-only, fixed), else
+        None: a population scalarises all such members' batches in one operation."""
+        return None
+
     def policy_may_learn(self) -> bool:
         """False while the policy must not learn yet (OP-RL before its first WeightUpdate, Algorithm 1)."""
         return True

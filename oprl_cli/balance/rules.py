@@ -19,6 +19,9 @@ class FixedWeights(RewardScheme):
     def weights(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self._w.expand(len(actions), -1)
 
+    def constant_weights(self) -> torch.Tensor | None:
+        return self._w
+
 
 def main_only(reward_dim: int) -> FixedWeights:
     return FixedWeights((1.0,) + (0.0,) * (reward_dim - 1))

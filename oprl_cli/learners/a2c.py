@@ -279,6 +279,9 @@ class A2C:
         vars(self.storage).update(state["rollout"])
         self.state, self.starts, self.last_obs = state["state"], state["starts"], state["last_obs"]
 
+    def module(self) -> nn.Module:
+        return self.net
+
     def restart_episodes(self) -> None:
         """The envs restarted (resume without saved envs): drop the unfinished rollout, zero the LSTM states."""
         self.storage.pos = 0

@@ -1,8 +1,16 @@
-"""Deep Q-learning (Mnih et al.; the paper's learner on charging & delivery, Sec. VI-B)."""
+"""Deep Q-learning (Mnih et al.; the paper's learner on charging & delivery, Sec. VI-B), for a POPULATION
+of P independent members trained in lockstep (a single run is P = 1).
+
+Each member has its own settings (gamma, epsilon schedule, learning rate, target interval, discounting of
+ticks), its own RNG for exploration and replay sampling, its own replay rows, Q and target networks and
+Adam state; the networks of all members are stacked (learners/batched.py), so one update costs about
+what one member's does.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -11,112 +19,179 @@ from torch.nn import functional as F
 from oprl_cli.balance.base import RewardScheme
 from oprl_cli.buffers import ReplayBuffer, ReplaySamples
 from oprl_cli.config import DQNConfig
+from oprl_cli.learners.batched import BatchedQ, MemberAdam, clip_member_grads
 from oprl_cli.learners.networks import QNetwork
 from oprl_cli.registry import EnvInfo
 from oprl_cli.vec_env import step_ticks
 
+SHARED = ("buffer_size", "batch_size", "hidden")
+"""DQN settings every member of one population must share (they shape the stacked arrays)."""
+
+
+@dataclass
+class DQNMember:
+    """What one member brings: its settings, its RNG and its initial Q-network (built under its seed)."""
+
+    cfg: DQNConfig
+    gamma: float
+    total_steps: int
+    rng: np.random.Generator
+    discount_ticks: bool
+    init: QNetwork
+
 
 class DQN:
-    """Q-network + target network, epsilon-greedy acting, replay of reward VECTORS.
+    """Q-networks + target networks, epsilon-greedy acting, replay of reward VECTORS, for P members.
 
-    The scheme scalarises each sampled batch at update time with its current weights, and the
-    TD target bootstraps on truncation but not on termination.
+    The scheme of each member scalarises that member's sampled batch at update time with its current
+    weights, and the TD target bootstraps on truncation but not on termination.
     """
 
-    def __init__(
-        self,
-        cfg: DQNConfig,
-        info: EnvInfo,
-        gamma: float,
-        total_steps: int,
-        rng: np.random.Generator,
-        discount_ticks: bool = True,
-    ):
-        self.cfg, self.gamma, self.total_steps, self.rng = cfg, gamma, total_steps, rng
-        self.discount_ticks = discount_ticks
+    def __init__(self, members: Sequence[DQNMember], info: EnvInfo):
+        first = members[0].cfg
+        for mem in members:
+            for key in SHARED:
+                if getattr(mem.cfg, key) != getattr(first, key):
+                    raise ValueError(f"population members differ in dqn.{key}; they must share {', '.join(SHARED)}")
+        self.cfgs = [mem.cfg for mem in members]
+        self.total_steps = [mem.total_steps for mem in members]
+        self.rngs = [mem.rng for mem in members]
+        self.discount_ticks = [mem.discount_ticks for mem in members]
+        self.members = len(members)
         self.n_actions = int(info.action_space.n)
-        self.q = QNetwork(info.observation_space, self.n_actions, cfg.hidden)
-        self.target = QNetwork(info.observation_space, self.n_actions, cfg.hidden)
-        self.target.load_state_dict(self.q.state_dict())
+        self.q = BatchedQ([mem.init for mem in members])
+        self.target = BatchedQ([mem.init for mem in members])
         self.target.requires_grad_(False)
-        # fused Adam and foreach clipping: ~1.5x faster updates of this small net on CPU
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.learning_rate, fused=True)
-        self.replay = ReplayBuffer(cfg.buffer_size, info.observation_space.shape, info.reward_dim)
-        self.n_updates = 0
+        self.gamma = torch.tensor([mem.gamma for mem in members], dtype=torch.float32)[:, None]
+        self.max_grad_norm = torch.tensor([c.max_grad_norm for c in self.cfgs], dtype=torch.float32)
+        self.optimizer = MemberAdam(list(self.q.parameters()), torch.tensor([c.learning_rate for c in self.cfgs]))
+        self.replay = ReplayBuffer(first.buffer_size, info.observation_space.shape, info.reward_dim, self.members)
+        self.n_updates = np.zeros(self.members, dtype=np.int64)
+        self._constant: tuple[torch.Tensor, torch.Tensor, list[int]] | None = None  # see _scalarize
 
-    def epsilon(self, env_steps: int) -> float:
-        c = self.cfg
-        frac = min(1.0, env_steps / (c.exploration_fraction * self.total_steps))
+    def epsilon(self, m: int, env_steps: int) -> float:
+        c = self.cfgs[m]
+        frac = min(1.0, env_steps / (c.exploration_fraction * self.total_steps[m]))
         return c.exploration_initial_eps + frac * (c.exploration_final_eps - c.exploration_initial_eps)
 
-    def act(self, obs: np.ndarray, env_steps: int | None) -> np.ndarray:
-        """Epsilon-greedy at training step `env_steps`; greedy when `env_steps` is None."""
+    def act(self, obs: Sequence[np.ndarray], env_steps: Sequence[int | None]) -> list[np.ndarray]:
+        """Epsilon-greedy per member at its training step; greedy where `env_steps[m]` is None."""
         with torch.no_grad():
-            greedy = self.q(torch.from_numpy(obs)).argmax(-1).numpy()
-        if env_steps is None:
-            return greedy
-        explore = self.rng.random(len(greedy)) < self.epsilon(env_steps)
-        return np.where(explore, self.rng.integers(0, self.n_actions, size=len(greedy)), greedy)
+            greedy = self.q(torch.from_numpy(np.stack(obs))).argmax(-1).numpy()
+        out = []
+        for m, steps in enumerate(env_steps):
+            if steps is None:
+                out.append(greedy[m])
+                continue
+            rng = self.rngs[m]
+            explore = rng.random(greedy.shape[1]) < self.epsilon(m, steps)
+            out.append(np.where(explore, rng.integers(0, self.n_actions, size=greedy.shape[1]), greedy[m]))
+        return out
 
-    def observe(self, obs: np.ndarray, actions: np.ndarray, step) -> None:
-        """Store the vector step (a `StepBatch`) that followed `act(obs)`; s' is the TRUE next state."""
-        ticks = step_ticks(step.infos) if self.discount_ticks else np.ones(len(actions), np.float32)
-        self.replay.add(obs, actions, step.rewards, step.final_obs, step.terminated, ticks)
+    def observe(self, m: int, obs: np.ndarray, actions: np.ndarray, step) -> None:
+        """Store the vector step (a `StepBatch`) that followed `act`; s' is the TRUE next state."""
+        ticks = step_ticks(step.infos) if self.discount_ticks[m] else np.ones(len(actions), np.float32)
+        self.replay.add(m, obs, actions, step.rewards, step.final_obs, step.terminated, ticks)
 
-    def policy(self, deterministic: bool = True) -> Callable[[np.ndarray], int]:
-        """The greedy single-env policy used by evaluation."""
-        return lambda obs: int(self.act(obs[None], None)[0])
+    def policy(self, m: int) -> Callable[[np.ndarray], int]:
+        """Member m's greedy single-env policy (evaluation)."""
 
-    def updates_due(self, steps_before: int, steps_after: int) -> int:
-        """Gradient steps to run after the env steps (steps_before, steps_after]."""
-        c = self.cfg
-        if steps_after < c.learning_starts or self.replay.size < c.batch_size:
+        def act(obs: np.ndarray) -> int:
+            with torch.no_grad():
+                q = self.q(torch.from_numpy(np.asarray(obs, np.float32))[None, None], slice(m, m + 1))
+            return int(q.argmax(-1)[0, 0])
+
+        return act
+
+    def updates_due(self, m: int, steps_before: int, steps_after: int) -> int:
+        """Member m's gradient steps after its env steps (steps_before, steps_after]."""
+        c = self.cfgs[m]
+        if steps_after < c.learning_starts or self.replay.size[m] < c.batch_size:
             return 0
         return (steps_after // c.train_freq - steps_before // c.train_freq) * c.gradient_steps
 
-    def next_batch(self) -> ReplaySamples:
-        return self.replay.sample(self.cfg.batch_size, self.rng)
+    def next_batch(self, m: int) -> np.ndarray:
+        """Member m's batch indices (the rows are gathered for all members at once in `update`)."""
+        return self.replay.indices(m, self.cfgs[m].batch_size, self.rngs[m])
 
-    def update(self, batch: ReplaySamples, scheme: RewardScheme) -> dict[str, float]:
-        reward = scheme.scalarize(batch.obs, batch.actions, batch.rewards)
+    def update(self, batches: dict[int, np.ndarray], schemes: Sequence[RewardScheme]) -> dict[int, dict[str, float]]:
+        """One gradient step of every member in `batches`; the others' parameters and Adam state stay."""
+        members = sorted(batches)
+        if not members:
+            return {}
+        idx = np.zeros((self.members, len(batches[members[0]])), dtype=np.int64)
+        for m in members:
+            idx[m] = batches[m]
+        active = torch.zeros(self.members, dtype=torch.bool)
+        active[members] = True
+        batch = self.replay.gather(idx)
+        reward = self._scalarize(batch, schemes, members)
         with torch.no_grad():
             next_q = self.target(batch.next_obs).max(-1).values
             target = reward + self.gamma**batch.ticks * (1.0 - batch.terminated) * next_q
-        q = self.q(batch.obs).gather(1, batch.actions[:, None]).squeeze(1)
-        loss = F.smooth_l1_loss(q, target)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.q.parameters(), self.cfg.max_grad_norm, foreach=True)
-        self.optimizer.step()
-        self.n_updates += 1
-        if self.n_updates % self.cfg.target_update_interval == 0:
-            self.target.load_state_dict(self.q.state_dict())
-        return {"train/loss": loss.item(), "train/q_mean": q.mean().item(), "train/reward_mean": reward.mean().item()}
+        q = self.q(batch.obs).gather(2, batch.actions[..., None]).squeeze(2)
+        losses = F.smooth_l1_loss(q, target, reduction="none").mean(1)
+        self.optimizer.zero_grad()
+        torch.where(active, losses, torch.zeros(())).sum().backward()
+        clip_member_grads(self.optimizer.params, self.max_grad_norm)
+        self.optimizer.step(active)
+        self.n_updates[members] += 1
+        stats = torch.stack([losses.detach(), q.detach().mean(1), reward.mean(1)]).tolist()
+        out = {}
+        for m in members:
+            if self.n_updates[m] % self.cfgs[m].target_update_interval == 0:
+                self.target.copy_member_from(self.q, m)
+            out[m] = {"train/loss": stats[0][m], "train/q_mean": stats[1][m], "train/reward_mean": stats[2][m]}
+        return out
 
-    def policy_state(self) -> dict[str, torch.Tensor]:
-        return self.q.state_dict()
+    def _scalarize(self, batch: ReplaySamples, schemes: Sequence[RewardScheme], members: list[int]) -> torch.Tensor:
+        """[P, batch] balanced rewards, eq. (4): each member's batch through its own scheme. Members with
+        constant weights (main-only, fixed) in one product; the others one by one. Zeros where not learning."""
+        if self._constant is None:
+            weights = [s.constant_weights() for s in schemes]
+            mask = torch.tensor([w is not None for w in weights])
+            stacked = torch.stack([w if w is not None else torch.zeros(batch.rewards.shape[2]) for w in weights])
+            self._constant = (mask, stacked[:, None, :], [m for m, w in enumerate(weights) if w is None])
+        mask, stacked, varying = self._constant
+        out = (batch.rewards * stacked).sum(-1) if mask.any() else torch.zeros(batch.rewards.shape[:2])
+        for m in varying:
+            if m in members:
+                out[m] = schemes[m].scalarize(batch.obs[m], batch.actions[m], batch.rewards[m])
+        return out
 
-    def load_policy_state(self, state: dict[str, torch.Tensor]) -> None:
-        self.q.load_state_dict(state)
-        self.target.load_state_dict(state)
+    def log_extras(self, m: int, env_steps: int) -> dict[str, float]:
+        return {"rollout/epsilon": self.epsilon(m, env_steps)}
 
-    def state_dict(self) -> dict[str, object]:
+    def policy_state(self, m: int) -> dict[str, torch.Tensor]:
+        return self.q.member_state(m)
+
+    def load_policy_state(self, m: int, state: dict[str, torch.Tensor]) -> None:
+        self.q.load_member_state(m, state)
+        self.target.load_member_state(m, state)
+
+    def member_state(self, m: int) -> dict[str, object]:
         return {
-            "q": self.q.state_dict(),
-            "target": self.target.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "replay": self.replay.state_dict(),
-            "n_updates": self.n_updates,
-            "rng": self.rng.bit_generator.state,
+            "q": self.q.member_state(m),
+            "target": self.target.member_state(m),
+            "optimizer": self.optimizer.member_state(m),
+            "replay": self.replay.member_state(m),
+            "n_updates": int(self.n_updates[m]),
+            "rng": self.rngs[m].bit_generator.state,
         }
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
-        self.q.load_state_dict(state["q"])
-        self.target.load_state_dict(state["target"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.replay.load_state_dict(state["replay"])
-        self.n_updates = state["n_updates"]
-        self.rng.bit_generator.state = state["rng"]
+    def load_member_state(self, m: int, state: dict[str, object]) -> None:
+        self.q.load_member_state(m, state["q"])
+        self.target.load_member_state(m, state["target"])
+        self.optimizer.load_member_state(m, state["optimizer"])
+        self.replay.load_member_state(m, state["replay"])
+        self.n_updates[m] = state["n_updates"]
+        self.rngs[m].bit_generator.state = state["rng"]
 
-    def restart_episodes(self) -> None:
+    def restart_episodes(self, m: int) -> None:
         """The envs restarted (resume without saved envs): nothing to do, the replay holds whole transitions."""
+
+    def bad_parameter(self, m: int) -> str | None:
+        for name, param in self.q.named_parameters():
+            if not torch.isfinite(param[m]).all():
+                return name
+        return None

@@ -1,0 +1,136 @@
+"""The learner interface the trainer loop is typed against: a POPULATION of P independent members.
+
+Every method names the member it acts on (`m`); `act` and `update` take all members at once, which is
+where a population learner batches (DQN: learners/batched.py). A learner written for one member implements
+`SingleLearner` and is lifted to a population of one by `SingleMember` (A2C on Doom: its cost is
+arithmetic, not dispatch, so P stays 1). A new learner is one file implementing either protocol.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from oprl_cli.balance.base import RewardScheme
+
+
+class Learner(Protocol):
+    members: int
+
+    def act(self, obs: Sequence[Any], env_steps: Sequence[int | None]) -> list[np.ndarray]:
+        """Each member's actions for its envs; exploring at `env_steps[m]`, greedy where it is None."""
+        ...
+
+    def observe(self, m: int, obs: Any, actions: np.ndarray, step: Any) -> None: ...
+
+    def updates_due(self, m: int, steps_before: int, steps_after: int) -> int: ...
+
+    def next_batch(self, m: int) -> Any: ...
+
+    def update(self, batches: dict[int, Any], schemes: Sequence[RewardScheme]) -> dict[int, dict[str, float]]:
+        """One gradient step for each member in `batches` (its scheme scalarises its batch)."""
+        ...
+
+    def log_extras(self, m: int, env_steps: int) -> dict[str, float]: ...
+
+    def policy(self, m: int) -> Callable[[Any], int]: ...
+
+    def policy_state(self, m: int) -> dict[str, torch.Tensor]: ...
+
+    def load_policy_state(self, m: int, state: dict[str, torch.Tensor]) -> None: ...
+
+    def member_state(self, m: int) -> dict[str, object]: ...
+
+    def load_member_state(self, m: int, state: dict[str, object]) -> None: ...
+
+    def restart_episodes(self, m: int) -> None: ...
+
+    def bad_parameter(self, m: int) -> str | None:
+        """The name of a non-finite parameter of member m, or None."""
+        ...
+
+
+class SingleLearner(Protocol):
+    """One member's learner (A2C): the same methods without the member index."""
+
+    def act(self, obs: Any, env_steps: int | None) -> np.ndarray: ...
+
+    def observe(self, obs: Any, actions: np.ndarray, step: Any) -> None: ...
+
+    def updates_due(self, steps_before: int, steps_after: int) -> int: ...
+
+    def next_batch(self) -> Any: ...
+
+    def update(self, batch: Any, scheme: RewardScheme) -> dict[str, float]: ...
+
+    def policy(self, deterministic: bool = True) -> Callable[[Any], int]: ...
+
+    def policy_state(self) -> dict[str, torch.Tensor]: ...
+
+    def load_policy_state(self, state: dict[str, torch.Tensor]) -> None: ...
+
+    def state_dict(self) -> dict[str, object]: ...
+
+    def load_state_dict(self, state: dict[str, object]) -> None: ...
+
+    def restart_episodes(self) -> None: ...
+
+    def module(self) -> torch.nn.Module: ...
+
+
+class SingleMember:
+    """A `SingleLearner` as a population of one."""
+
+    members = 1
+
+    def __init__(self, learner: SingleLearner):
+        self.learner = learner
+
+    def act(self, obs: Sequence[Any], env_steps: Sequence[int | None]) -> list[np.ndarray]:
+        return [self.learner.act(obs[0], env_steps[0])]
+
+    def observe(self, m: int, obs: Any, actions: np.ndarray, step: Any) -> None:
+        self.learner.observe(obs, actions, step)
+
+    def updates_due(self, m: int, steps_before: int, steps_after: int) -> int:
+        return self.learner.updates_due(steps_before, steps_after)
+
+    def next_batch(self, m: int) -> Any:
+        return self.learner.next_batch()
+
+    def update(self, batches: dict[int, Any], schemes: Sequence[RewardScheme]) -> dict[int, dict[str, float]]:
+        return {m: self.learner.update(batch, schemes[m]) for m, batch in batches.items()}
+
+    def log_extras(self, m: int, env_steps: int) -> dict[str, float]:
+        return {}
+
+    def policy(self, m: int) -> Callable[[Any], int]:
+        return self.learner.policy()
+
+    def policy_state(self, m: int) -> dict[str, torch.Tensor]:
+        return self.learner.policy_state()
+
+    def load_policy_state(self, m: int, state: dict[str, torch.Tensor]) -> None:
+        self.learner.load_policy_state(state)
+
+    def member_state(self, m: int) -> dict[str, object]:
+        return self.learner.state_dict()
+
+    def load_member_state(self, m: int, state: dict[str, object]) -> None:
+        self.learner.load_state_dict(state)
+
+    def restart_episodes(self, m: int) -> None:
+        self.learner.restart_episodes()
+
+    def bad_parameter(self, m: int) -> str | None:
+        return first_bad_parameter(self.learner.module())
+
+
+def first_bad_parameter(module: torch.nn.Module) -> str | None:
+    for name, param in module.named_parameters():
+        if not torch.isfinite(param).all():
+            return name
+    return None

@@ -1,0 +1,92 @@
+"""Population training: P members in THE trainer loop, each the run it would be alone."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import tiny
+
+from oprl_cli.trainer import MemberSpec, population_key, train, train_population
+
+OPRL_SMALL = {"scheme.oprl.capacity": 20, "scheme.oprl.retain": 10, "scheme.oprl.weight_updates": 20}
+
+
+def histories(cfgs):
+    """Train `cfgs` as one population; per member: {metric: [(step, value), ...]} and the result."""
+    logs = [dict() for _ in cfgs]
+
+    def logger(store):
+        def log(metrics, step):
+            for key, value in metrics.items():
+                if not key.startswith("perf/"):  # wall-clock shares differ run to run
+                    store.setdefault(key, []).append((step, value))
+
+        return log
+
+    results = train_population([MemberSpec(cfg, logger(logs[i])) for i, cfg in enumerate(cfgs)])
+    return logs, results
+
+
+def members():
+    """Three members that differ in seed, scheme and gamma (OP-RL with a WeightUpdate every 10 episodes)."""
+    return [
+        tiny(seed=0, total_steps=2300),
+        tiny(seed=1, total_steps=2300, **{"scheme.name": "fixed", "scheme.weights": [0.7, 0.3]}, gamma=0.9),
+        tiny(seed=2, total_steps=2300, **{"scheme.name": "oprl", **OPRL_SMALL}),
+    ]
+
+
+def assert_close(a, b):
+    assert a.keys() == b.keys()
+    for key in a:
+        steps_a, values_a = zip(*a[key], strict=True)
+        steps_b, values_b = zip(*b[key], strict=True)
+        assert steps_a == steps_b, key
+        np.testing.assert_allclose(values_a, values_b, rtol=1e-5, atol=1e-6, err_msg=key)
+
+
+def test_a_population_of_one_is_the_single_run_trainer():
+    cfg = tiny(seed=5)
+    (log,), (result,) = histories([cfg])
+    alone = train(cfg)
+    assert log["train/loss"] and result.evaluation.trace.equals(alone.evaluation.trace)
+    for key, value in alone.learner.q.state_dict().items():
+        assert torch.equal(value, result.learner.q.state_dict()[key])
+
+
+def test_each_member_of_a_population_matches_the_member_trained_alone():
+    """2,000 updates (learning from step 300 to 2,300) of each member, in a population of 3 and alone."""
+    cfgs = members()
+    together, results = histories(cfgs)
+    assert all(not isinstance(r, BaseException) for r in results)
+    assert any(k.startswith("balancer/") for k in together[2]), "the OP-RL member never balanced"
+    for i, cfg in enumerate(cfgs):
+        (alone,), (single,) = histories([cfg])
+        assert len(alone["train/loss"]) >= 3
+        assert_close(together[i], alone)
+        for key, value in single.policy_state().items():
+            torch.testing.assert_close(results[i].policy_state()[key], value, rtol=1e-5, atol=1e-6)
+
+
+def test_members_never_share_data():
+    """Changing one member's scheme and seed changes none of the other members' numbers."""
+    cfgs = members()
+    base, _ = histories(cfgs)
+    planted = [cfgs[0], tiny(seed=9, total_steps=2300, **{"scheme.name": "fixed", "scheme.weights": [0.1, 0.9]}), cfgs[2]]
+    changed, _ = histories(planted)
+    assert base[0] == changed[0] and base[2] == changed[2]
+    assert base[1] != changed[1]
+
+
+def test_a_failing_member_fails_alone():
+    cfgs = [tiny(seed=0, total_steps=1500), tiny(seed=1, total_steps=1500, fail_at_step=700)]
+    _, results = histories(cfgs)
+    assert isinstance(results[1], RuntimeError) and "fail_at_step=700" in str(results[1])
+    assert results[0].env_steps == 1500 and "eval/deliveries" in results[0].evaluation.metrics
+
+
+def test_population_keys_group_what_can_share_stacked_networks():
+    a, b = tiny(seed=0), tiny(seed=1, gamma=0.9, **{"scheme.name": "oprl"})
+    assert population_key(a) == population_key(b) is not None
+    assert population_key(tiny(**{"dqn.hidden": [32]})) != population_key(a)
+    with pytest.raises(ValueError, match="dqn.hidden"):
+        train_population([MemberSpec(a), MemberSpec(tiny(**{"dqn.hidden": [32]}))])
