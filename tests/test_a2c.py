@@ -69,7 +69,9 @@ def test_a2c_learns_the_tiny_game():
 
 def test_a2c_same_seed_same_result():
     a, b = train(tiny_a2c(seed=3, total_steps=800)), train(tiny_a2c(seed=3, total_steps=800))
-    for va, vb in zip(a.learner.learner.net.state_dict().values(), b.learner.learner.net.state_dict().values(), strict=True):
+    for va, vb in zip(
+        a.learner.learner.net.state_dict().values(), b.learner.learner.net.state_dict().values(), strict=True
+    ):
         assert torch.equal(va, vb)
     assert a.evaluation.trace.equals(b.evaluation.trace)
 

@@ -71,7 +71,11 @@ def test_members_never_share_data():
     """Changing one member's scheme and seed changes none of the other members' numbers."""
     cfgs = members()
     base, _ = histories(cfgs)
-    planted = [cfgs[0], tiny(seed=9, total_steps=2300, **{"scheme.name": "fixed", "scheme.weights": [0.1, 0.9]}), cfgs[2]]
+    planted = [
+        cfgs[0],
+        tiny(seed=9, total_steps=2300, **{"scheme.name": "fixed", "scheme.weights": [0.1, 0.9]}),
+        cfgs[2],
+    ]
     changed, _ = histories(planted)
     assert base[0] == changed[0] and base[2] == changed[2]
     assert base[1] != changed[1]

@@ -141,7 +141,9 @@ def test_a_population_sweep_gives_each_member_the_run_a_lone_child_has(tmp_path)
         files = sorted(a.path for a in client.list_artifacts(run.info.run_id))
         assert files == sorted(a.path for a in MlflowClient(alone).list_artifacts(other.info.run_id))
         assert {"config.toml", "policy.pt", "eval_trace.csv"} <= set(files)
-    assert "weight_net.pt" in {a.path for a in client.list_artifacts(together["delivery__oprl__M12-K6__s0"].info.run_id)}
+    assert "weight_net.pt" in {
+        a.path for a in client.list_artifacts(together["delivery__oprl__M12-K6__s0"].info.run_id)
+    }
     again = run_sweep("baselines", "delivery", "tiny", children, Tracker(packed), LocalBackend(1), "t", population=64)
     assert [r.status for r in again.results] == ["SKIPPED"] * 6
 
