@@ -3,6 +3,8 @@
 Every figure is the median of `repeats` runs with its spread (min-max). Sections:
 - delivery: raw env steps/s (one env; the trainer's vector form), trainer env steps/s per scheme, the
   learner ceiling (what DQN's own updates alone would allow), ratios;
+- population: member env steps/s of P = 1, 8, 45 delivery children trained as one population, against
+  P = 1 (oprl_cli/bench_population.py);
 - doom: raw env steps/s with 1 and 2 pinned processes, A2C end-to-end env steps/s, the A2C learner
   ceiling, ratios;
 - balancer: one OP-RL WeightUpdate phase and the OP-Pareto ranking as the buffer size M grows, with the
@@ -30,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-SECTIONS = ("delivery", "doom", "balancer", "tracking", "memory")
+SECTIONS = ("delivery", "population", "doom", "balancer", "tracking", "memory")
 
 
 @dataclass
@@ -81,6 +83,8 @@ class Sizes:
     buffer_sizes: tuple[int, ...] = (100, 300, 1000, 3000)
     weight_updates: int = 200
     """Bradley-Terry steps per WeightUpdate phase (delivery's setting in experiments.toml)."""
+    population_steps: int = 6_000
+    """Env steps per member in the population section (learning starts at 1,000)."""
 
     @classmethod
     def quick(cls) -> Sizes:
@@ -93,6 +97,7 @@ class Sizes:
             update_repeats=50,
             buffer_sizes=(100, 300, 1000, 3000),
             weight_updates=20,
+            population_steps=2_000,
         )
 
 
@@ -468,8 +473,15 @@ def bench_memory(sizes: Sizes) -> list[Figure]:
     ]
 
 
+def bench_population(sizes: Sizes) -> list[Figure]:
+    from oprl_cli.bench_population import bench_population as bench
+
+    return bench(sizes)
+
+
 BENCHES = {
     "delivery": bench_delivery,
+    "population": bench_population,
     "doom": bench_doom,
     "balancer": bench_balancer,
     "tracking": bench_tracking,

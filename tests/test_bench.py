@@ -34,5 +34,5 @@ def test_bench_refuses_an_unknown_section(tmp_path, store):
     assert result.returncode == 2
     assert (
         result.stderr.strip()
-        == "error: --only 'gpu': unknown section; allowed: delivery, doom, balancer, tracking, memory"
+        == "error: --only 'gpu': unknown section; allowed: delivery, population, doom, balancer, tracking, memory"
     )

@@ -20,7 +20,11 @@ from oprl_cli.learners.networks import BoxScaler, QNetwork
 
 
 class BatchedQ(nn.Module):
-    """P copies of `QNetwork` on a flat Box: a BoxScaler, then Linear+ReLU layers, over [P, N, obs_dim]."""
+    """P copies of `QNetwork` on a flat Box: a BoxScaler, then Linear+ReLU layers, over [P, N, obs_dim].
+
+    All of a member's weights live in one row of ONE parameter `flat` [P, n_params] (layer weights as
+    [in, out] blocks, then biases), so Adam and gradient clipping are a handful of operations on one
+    tensor whatever the depth; the layers are views of it."""
 
     def __init__(self, templates: Sequence[QNetwork]):
         super().__init__()
@@ -30,60 +34,107 @@ class BatchedQ(nn.Module):
         self.register_buffer("low", torch.stack([t.encoder.low for t in templates])[:, None])
         self.register_buffer("scale", torch.stack([t.encoder.scale for t in templates])[:, None])
         linears = [[m for m in t.head if isinstance(m, nn.Linear)] for t in templates]
-        self.weights = nn.ParameterList(
-            nn.Parameter(torch.stack([layers[i].weight.detach().t() for layers in linears]).contiguous())
-            for i in range(len(linears[0]))
-        )
-        self.biases = nn.ParameterList(
-            nn.Parameter(torch.stack([layers[i].bias.detach()[None] for layers in linears]))
-            for i in range(len(linears[0]))
-        )
+        self.shapes = [(lin.in_features, lin.out_features) for lin in linears[0]]
+        rows = []
+        for layers in linears:
+            parts = [lin.weight.detach().t().reshape(-1) for lin in layers] + [lin.bias.detach() for lin in layers]
+            rows.append(torch.cat(parts))
+        self.flat = nn.Parameter(torch.stack(rows))
         self.keys = [k for k in templates[0].state_dict() if k.startswith("head.")]
 
     @property
     def members(self) -> int:
         return self.low.shape[0]
 
+    def layers(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight [P', in, out], bias [P', 1, out]) views of `flat` [P', n_params], layer by layer."""
+        out, offset, weights = [], 0, []
+        for n_in, n_out in self.shapes:
+            weights.append(flat[:, offset : offset + n_in * n_out].view(-1, n_in, n_out))
+            offset += n_in * n_out
+        for w, (_, n_out) in zip(weights, self.shapes, strict=True):
+            out.append((w, flat[:, offset : offset + n_out].view(-1, 1, n_out)))
+            offset += n_out
+        return out
+
     def forward(self, obs: torch.Tensor, members: slice | None = None) -> torch.Tensor:
         """[P', N, obs_dim] -> [P', N, n_actions] for the members in `members` (default all)."""
         sel = members if members is not None else slice(None)
         h = (obs - self.low[sel]) * self.scale[sel]
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b[sel], h, w[sel])
-            if i < last:
+        layers = self.layers(self.flat[sel])
+        for i, (w, b) in enumerate(layers):
+            h = torch.baddbmm(b, h, w)
+            if i < len(layers) - 1:
                 h = torch.relu(h)
         return h
 
     def member_state(self, m: int) -> dict[str, torch.Tensor]:
         """Member m as a `QNetwork.state_dict()` (what a single run saves as policy.pt)."""
         state = {"encoder.low": self.low[m, 0].clone(), "encoder.scale": self.scale[m, 0].clone()}
-        pairs = zip(self.weights, self.biases, strict=True)
-        for i, (w, b) in enumerate(pairs):
-            wkey, bkey = self.keys[2 * i], self.keys[2 * i + 1]
-            state[wkey], state[bkey] = w[m].detach().t().clone(), b[m, 0].detach().clone()
+        for i, (w, b) in enumerate(self.layers(self.flat.detach()[m : m + 1])):
+            state[self.keys[2 * i]], state[self.keys[2 * i + 1]] = w[0].t().clone(), b[0, 0].clone()
         return state
 
     @torch.no_grad()
     def load_member_state(self, m: int, state: dict[str, torch.Tensor]) -> None:
         self.low[m, 0], self.scale[m, 0] = state["encoder.low"], state["encoder.scale"]
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            w[m] = state[self.keys[2 * i]].t()
-            b[m, 0] = state[self.keys[2 * i + 1]]
+        for i, (w, b) in enumerate(self.layers(self.flat[m : m + 1])):
+            w[0] = state[self.keys[2 * i]].t()
+            b[0, 0] = state[self.keys[2 * i + 1]]
 
     @torch.no_grad()
     def copy_member_from(self, other: BatchedQ, m: int) -> None:
-        for mine, theirs in zip(self.parameters(), other.parameters(), strict=True):
-            mine[m] = theirs[m]
+        self.flat[m] = other.flat[m]
+
+
+def stackable_weight_net(module: object) -> bool:
+    """A weight net whose members can be evaluated stacked: a BoxScaler encoder, an MLP head."""
+    head = getattr(module, "head", None)
+    return isinstance(getattr(module, "encoder", None), BoxScaler) and isinstance(head, nn.Sequential)
+
+
+class StackedWeightNets:
+    """softmax(W_g(s, a)) of G weight nets (balance/weight_net.py) in about the operations of one net.
+    Their parameters are stacked once and again only after one of them changed (a WeightUpdate): the
+    key is the in-place version counter of every parameter."""
+
+    def __init__(self) -> None:
+        self.key: tuple[int, ...] | None = None
+        self.stacked: tuple[torch.Tensor, torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]] | None = None
+
+    @torch.no_grad()
+    def __call__(self, nets: Sequence[nn.Module], obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Net g on row g of obs [G, B, d] and actions [G, B]: weights [G, B, reward_dim]."""
+        key = tuple(x for n in nets for p in n.parameters() for x in (id(p), p._version))
+        if key != self.key or self.stacked is None:
+            linears = [[m for m in n.head if isinstance(m, nn.Linear)] for n in nets]
+            layers = [
+                (
+                    torch.stack([ls[i].weight for ls in linears]).transpose(1, 2).contiguous(),
+                    torch.stack([ls[i].bias for ls in linears])[:, None],
+                )
+                for i in range(len(linears[0]))
+            ]
+            low = torch.stack([n.encoder.low for n in nets])[:, None]
+            scale = torch.stack([n.encoder.scale for n in nets])[:, None]
+            self.key, self.stacked = key, (low, scale, layers)
+        low, scale, layers = self.stacked
+        onehot = torch.nn.functional.one_hot(actions.long(), nets[0].n_actions).float()
+        h = torch.cat([(obs - low) * scale, onehot], dim=-1)
+        for i, (w, b) in enumerate(layers):
+            h = torch.baddbmm(b, h, w)
+            if i < len(layers) - 1:
+                h = torch.relu(h)
+        return torch.softmax(h, dim=-1)
 
 
 def clip_member_grads(params: Sequence[torch.Tensor], max_norm: torch.Tensor) -> None:
     """`clip_grad_norm_` per member: each member's gradients scaled by min(1, max_norm / (its norm + 1e-6))."""
     grads = [p.grad for p in params if p.grad is not None]
     norms = torch.stack([g.pow(2).flatten(1).sum(1) for g in grads]).sum(0).sqrt()
-    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)[:, None, None]
+    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
     for g in grads:
-        g.mul_(coef)
+        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
 
 
 class MemberAdam:
@@ -92,15 +143,15 @@ class MemberAdam:
 
     def __init__(self, params: Sequence[torch.Tensor], lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
         self.params = list(params)
-        self.lr = lr.reshape(-1, 1, 1).float()
+        self.lr = lr.reshape(-1, 1).float()  # [P, 1]: parameters are [P, n] (BatchedQ.flat)
         self.b1, self.b2, self.eps = betas[0], betas[1], eps
-        self.steps = torch.zeros(len(self.lr), 1, 1)
+        self.steps = torch.zeros(len(self.lr), 1)
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
 
     @torch.no_grad()
     def step(self, active: torch.Tensor) -> None:
-        a = active.reshape(-1, 1, 1).float()
+        a = active.reshape(-1, 1).float()
         self.steps += a
         steps = self.steps.clamp(min=1.0)
         c1 = 1.0 - (1.0 - self.b1) * a  # b1 where active, 1 where not (and the grads there are 0)

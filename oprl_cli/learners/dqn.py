@@ -19,7 +19,7 @@ from torch.nn import functional as F
 from oprl_cli.balance.base import RewardScheme
 from oprl_cli.buffers import ReplayBuffer, ReplaySamples
 from oprl_cli.config import DQNConfig
-from oprl_cli.learners.batched import BatchedQ, MemberAdam, clip_member_grads
+from oprl_cli.learners.batched import BatchedQ, MemberAdam, StackedWeightNets, clip_member_grads, stackable_weight_net
 from oprl_cli.learners.networks import QNetwork
 from oprl_cli.registry import EnvInfo
 from oprl_cli.vec_env import step_ticks
@@ -67,7 +67,8 @@ class DQN:
         self.optimizer = MemberAdam(list(self.q.parameters()), torch.tensor([c.learning_rate for c in self.cfgs]))
         self.replay = ReplayBuffer(first.buffer_size, info.observation_space.shape, info.reward_dim, self.members)
         self.n_updates = np.zeros(self.members, dtype=np.int64)
-        self._constant: tuple[torch.Tensor, torch.Tensor, list[int]] | None = None  # see _scalarize
+        self._constant: tuple[torch.Tensor, torch.Tensor] | None = None  # see _scalarize
+        self._weight_nets = StackedWeightNets()
 
     def epsilon(self, m: int, env_steps: int) -> float:
         c = self.cfgs[m]
@@ -145,18 +146,27 @@ class DQN:
         return out
 
     def _scalarize(self, batch: ReplaySamples, schemes: Sequence[RewardScheme], members: list[int]) -> torch.Tensor:
-        """[P, batch] balanced rewards, eq. (4): each member's batch through its own scheme. Members with
-        constant weights (main-only, fixed) in one product; the others one by one. Zeros where not learning."""
+        """[P, batch] balanced rewards r_w = sum_i w_i(s, a) r_i (eq. (4)), each member's batch through its
+        own scheme, computed on every row (a zero reward vector gives 0 whatever w is): members with
+        constant weights (main-only, fixed) in one product, OP-RL members' weight nets stacked
+        (learners/batched.py), any other scheme (the dynamic rules) member by member."""
         if self._constant is None:
             weights = [s.constant_weights() for s in schemes]
             mask = torch.tensor([w is not None for w in weights])
             stacked = torch.stack([w if w is not None else torch.zeros(batch.rewards.shape[2]) for w in weights])
-            self._constant = (mask, stacked[:, None, :], [m for m, w in enumerate(weights) if w is None])
-        mask, stacked, varying = self._constant
-        out = (batch.rewards * stacked).sum(-1) if mask.any() else torch.zeros(batch.rewards.shape[:2])
-        for m in varying:
-            if m in members:
-                out[m] = schemes[m].scalarize(batch.obs[m], batch.actions[m], batch.rewards[m])
+            self._constant = (mask, stacked[:, None, :])
+        mask, constant = self._constant
+        out = (batch.rewards * constant).sum(-1) if mask.any() else torch.zeros(batch.rewards.shape[:2])
+        varying = [m for m in members if not mask[m]]
+        nets = [m for m in varying if stackable_weight_net(getattr(schemes[m], "net", None))]
+        if nets:
+            rows = torch.tensor(nets)
+            w = self._weight_nets([schemes[m].net for m in nets], batch.obs[rows], batch.actions[rows])
+            out[rows] = (w * batch.rewards[rows]).sum(-1)
+        with torch.no_grad():
+            for m in varying:
+                if m not in nets:
+                    out[m] = (schemes[m].weights(batch.obs[m], batch.actions[m]) * batch.rewards[m]).sum(-1)
         return out
 
     def log_extras(self, m: int, env_steps: int) -> dict[str, float]:
