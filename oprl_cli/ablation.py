@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from oprl_cli.collect import MISSING, Cell, Collected, fmt_ci
+from oprl_cli.collect import MISSING, Cell, Collected
+from oprl_cli.stats import fmt_interval
 from oprl_cli.tracking import Tracker
 
 LOW_BATTERY = 9
@@ -40,12 +41,12 @@ def _greedy_charge_weights(tracker: Tracker, run_id: str, capacity: int) -> tupl
 
 def _fmt(values: list[float]) -> str:
     values = [v for v in values if not math.isnan(v)]
-    return fmt_ci(values) if values else MISSING
+    return fmt_interval(values) if values else MISSING
 
 
 def ablation_table(tracker: Tracker, col: Collected) -> pd.DataFrame:
     """One row per ablation grid: greedy deliveries and charges, the weights at greedy charges, and the
-    largest logit gap over training (mean ± 95% CI over seeds)."""
+    largest logit gap over training (mean [95% bootstrap CI] over seeds)."""
     rows = []
     for cell in col.cells.values():
         ids = list(cell.runs["run_id"]) if len(cell.runs) else []
@@ -55,8 +56,8 @@ def ablation_table(tracker: Tracker, col: Collected) -> pd.DataFrame:
             {
                 "configuration": cell.grid,
                 "seeds": len(ids),
-                "deliveries": fmt_ci(cell.values("deliveries")),
-                "charges": fmt_ci(cell.values("charges")),
+                "deliveries": fmt_interval(cell.values("deliveries")),
+                "charges": fmt_interval(cell.values("charges")),
                 f"w_c at charges, battery <= {LOW_BATTERY}": _fmt([w[0] for w in weights]),
                 "w_c at charges, full battery": _fmt([w[1] for w in weights]),
                 "largest logit gap": _fmt([_history_max(tracker, r, "balancer/logit_gap_max") for r in ids]),

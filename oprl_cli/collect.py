@@ -3,21 +3,18 @@ statistics the tables print. Shared by `tables` and `ablation`."""
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
-from scipy import stats
 
 from oprl_cli.config import RunConfig, expand
 from oprl_cli.runner import experiment_name
+from oprl_cli.stats import MISSING
 from oprl_cli.tracking import Tracker
 
-MISSING = "—"
+__all__ = ["MISSING", "Cell", "Collected", "collect"]
 RUN_COLUMNS = (
     "run_id",
     "run_name",
@@ -77,24 +74,6 @@ def summary_frame(runs: pd.DataFrame, objectives: tuple[str, ...]) -> pd.DataFra
 
 
 # --- statistics ----------------------------------------------------------------------------------
-
-
-def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
-    """Mean and half-width of the Student-t confidence interval (nan half-width for one value)."""
-    x = np.asarray(values, dtype=float)
-    if len(x) == 0:
-        return float("nan"), float("nan")
-    if len(x) == 1:
-        return float(x[0]), float("nan")
-    half = stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
-    return float(x.mean()), float(half)
-
-
-def fmt_ci(values: Sequence[float]) -> str:
-    if len(values) == 0:
-        return MISSING
-    mean, half = mean_ci(values)
-    return f"{mean:.2f}" if math.isnan(half) else f"{mean:.2f} ± {half:.2f}"
 
 
 # --- the expected children and the runs found for them --------------------------------------------

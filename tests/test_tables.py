@@ -1,6 +1,5 @@
-"""Tables and figures from a real store filled by a tiny real sweep; CI arithmetic on known samples."""
+"""Tables and figures from a real store filled by a tiny real sweep; the statistics are in test_stats.py."""
 
-import math
 
 import pandas as pd
 import pytest
@@ -9,18 +8,9 @@ from typer.testing import CliRunner
 
 from oprl_cli import paper
 from oprl_cli.cli import app
-from oprl_cli.collect import MISSING, mean_ci
+from oprl_cli.collect import MISSING
 from oprl_cli.tables import delivery_tables, write
 from oprl_cli.tracking import Tracker
-
-
-def test_mean_ci_on_known_samples():
-    mean, half = mean_ci([1.0, 2.0, 3.0])
-    assert mean == 2.0 and half == pytest.approx(4.302653 * 1.0 / math.sqrt(3), rel=1e-6)  # t(0.975, 2) s / sqrt(n)
-    mean, half = mean_ci([5.0, 5.0, 5.0, 5.0])
-    assert (mean, half) == (5.0, 0.0)
-    mean, half = mean_ci([7.0])
-    assert mean == 7.0 and math.isnan(half)
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +52,10 @@ def test_tables_structure_paper_columns_and_provenance(swept):
     )
     assert t2["w_c (paper)"].tolist()[:16] == paper.TABLE2["w_c"]
     base = ts.tables["baselines"][1]
-    assert set(base["scheme"]) == {"main", "fixed", "oprl"} and "paper's claim" in base.columns
+    assert set(base["scheme"]) == {"main", "fixed", "dynamic", "oprl"} and "paper's claim" in base.columns
+    assert {"deliveries IQM", "P(OP-RL delivers more)"} <= set(base.columns)
+    # one seed: the interval is the value alone, and P(OP-RL > row) is 0, 0.5 or 1
+    assert set(base.loc[base["scheme"] != "oprl", "P(OP-RL delivers more)"]) <= {"0.00", "0.50", "1.00"}
     assert ts.notes == []
     assert ts.provenance["budget"] == "tiny" and ts.provenance["latest sweep run"] != MISSING
     files = write(ts, tmp / "results" / "delivery", "csv")

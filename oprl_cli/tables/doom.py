@@ -1,0 +1,153 @@
+"""Doom: Table III, the baselines, Figs. 8 and 10 (Sec. VI-C)."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from oprl_cli import paper
+from oprl_cli.collect import MISSING, Cell, Collected, collect
+from oprl_cli.config import RunConfig
+from oprl_cli.stats import fmt_interval
+from oprl_cli.tables.figures import learning_curves, plot_curves
+from oprl_cli.tables.report import TableSet, provenance
+from oprl_cli.tracking import Tracker
+
+DOOM_OBJECTIVES = ("kills", "clips", "medkits")
+
+
+def _counts_row(
+    label: str, cell: Cell | None, paper_values: tuple[int, ...] | None, n_configs: int | None = None
+) -> dict:
+    row: dict[str, Any] = {"setting": label}
+    row["seeds"] = f"{len(cell.runs)}/{len(cell.configs)}" if cell is not None else (n_configs or MISSING)
+    for name in DOOM_OBJECTIVES:
+        row[name] = fmt_interval(cell.values(name)) if cell is not None else MISSING
+    for name, value in zip(DOOM_OBJECTIVES, paper_values or (MISSING,) * 3, strict=True):
+        row[f"{name} (paper)"] = str(value)
+    return row
+
+
+def scripted_reference(cfg: RunConfig, episodes: int = 20) -> dict[str, list[float]]:
+    """The scripted reference agent (`envs/doom/scripted.py`) on the evaluation's seeds of `cfg`."""
+    from envs.doom.env import DoomDefendLineAcidEnv
+    from envs.doom.scripted import ScriptedAgent, play
+
+    env = DoomDefendLineAcidEnv(cfg.doom.scenario, screen_size=cfg.doom.screen_size, privileged=True)
+    agent = ScriptedAgent(env.scenario)
+    try:
+        rows = [play(env, agent, seed=10_000 + i) for i in range(episodes)]
+    finally:
+        env.close()
+    return {name: [r[name] for r in rows] for name in DOOM_OBJECTIVES}
+
+
+def doom_table3(col: Collected, scripted: dict[str, list[float]], episodes: int) -> pd.DataFrame:
+    """Table III: eqs. (11) and (12) per setting, OP-RL, and the scripted reference agent, beside the paper's."""
+    rows = []
+    for grid, key in (
+        ("dynamic11", lambda c: c.configs[0].scheme.delta),
+        ("dynamic12", lambda c: c.configs[0].scheme.m),
+    ):
+        for cell in sorted(col.grid(grid), key=key):
+            rows.append(_counts_row(f"eq. ({grid[-2:]}), {cell.setting}", cell, paper.TABLE3.get(cell.setting)))
+    row = {
+        "setting": f"scripted reference agent ({episodes} episodes; the paper's row: human players)",
+        "seeds": MISSING,
+    }
+    for name in DOOM_OBJECTIVES:
+        row[name] = fmt_interval(scripted[name])
+    for name, value in zip(DOOM_OBJECTIVES, paper.TABLE3_HUMAN, strict=True):
+        row[f"{name} (paper)"] = str(value)
+    rows.append(row)
+    for cell in col.grid("oprl"):
+        rows.append(_counts_row(f"OP-RL ({cell.setting})", cell, paper.TABLE3_OPRL))
+    return pd.DataFrame(rows)
+
+
+def doom_baselines(col: Collected) -> pd.DataFrame:
+    """Main-only gamma sweep, fixed weights and OP-RL: greedy counts (mean [95% bootstrap CI]) and the paper's claims."""
+    rows = []
+    for grid in ("main", "fixed", "oprl"):
+        for cell in col.grid(grid):
+            row = {"scheme": grid, "setting": cell.setting, "seeds": f"{len(cell.runs)}/{len(cell.configs)}"}
+            row.update({name: fmt_interval(cell.values(name)) for name in DOOM_OBJECTIVES})
+            row["ep_len"] = fmt_interval(cell.values("ep_len"))
+            row["paper's claim"] = paper.DOOM_BASELINE_CLAIMS.get((grid, cell.setting), MISSING)
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def plot_weights_vs_state(tracker: Tracker, col: Collected, path: Path) -> str:
+    """Fig. 10 analogue: OP-RL's learned w_km, w_cc, w_cm against health (colour: ammo) along its greedy
+    evaluation episodes, at the steps where that objective was rewarded (grey: every step)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells = [c for c in col.grid("oprl") if len(c.runs)]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.8), sharey=True)
+    caption = "no OP-RL run"
+    if cells:
+        run = cells[0].runs.sort_values("seed").iloc[0]
+        trace = pd.read_csv(io.StringIO(tracker.download_text(run["run_id"], "eval_trace.csv")))
+        caption = f"run {run['run_name']} ({run['run_id'][:8]}), {trace['episode'].nunique()} greedy episodes"
+        for ax, name, title in zip(axes, DOOM_OBJECTIVES, ("(a) killing", "(b) clips", "(c) medkits"), strict=True):
+            ax.scatter(trace["health"], trace[f"w_{name}"], s=3, c="0.8", label="every step")
+            hit = trace[trace[f"r_{name}"] > 0]
+            points = ax.scatter(hit["health"], hit[f"w_{name}"], s=18, c=hit["ammo"], cmap="viridis", vmin=0, vmax=5)
+            ax.set_title(f"{title}: w_{name} ({len(hit)} events)")
+            ax.set_xlabel("health")
+            ax.grid(alpha=0.3)
+        axes[0].set_ylabel("learned weight")
+        fig.colorbar(points, ax=axes, label="ammo", shrink=0.8)
+    else:
+        axes[1].text(0.5, 0.5, "no finished OP-RL run", ha="center", transform=axes[1].transAxes)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return caption
+
+
+def doom_tables(tracker: Tracker, budget: str, out: Path, experiments: Path | None = None) -> TableSet:
+    col = collect(tracker, "doom", budget, experiments)
+    episodes = 20
+    scripted = scripted_reference(next(iter(col.cells.values())).configs[0], episodes)
+    tables = {
+        "table3": (
+            "Table III: eqs. (11)-(12) per setting, the scripted reference agent and OP-RL "
+            "(greedy evaluation, mean [95% bootstrap CI] over seeds)",
+            doom_table3(col, scripted, episodes),
+        ),
+        "baselines": (
+            "Baselines: main-only gamma sweep, fixed weights [w_km, w_cc, w_cm], OP-RL (greedy evaluation)",
+            doom_baselines(col),
+        ),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    plot_curves(
+        learning_curves(tracker, col.grid("main") + col.grid("oprl"), "rollout/kills"),
+        "Fig. 8a: OP-RL vs main reward only",
+        "kills per episode (training)",
+        out / "fig8a.png",
+    )
+    plot_curves(
+        learning_curves(tracker, col.grid("fixed") + col.grid("oprl"), "rollout/kills"),
+        "Fig. 8b: OP-RL vs fixed weights",
+        "kills per episode (training)",
+        out / "fig8b.png",
+    )
+    fig10 = plot_weights_vs_state(tracker, col, out / "fig10.png")
+    figures = {
+        "fig8a.png": "Fig. 8a: training kills per episode, OP-RL vs main-only gammas (mean and 95% bootstrap band over seeds)",
+        "fig8b.png": "Fig. 8b: training kills per episode, OP-RL vs fixed weights",
+        "fig10.png": "Fig. 10 analogue: OP-RL's weights against health (colour: ammo) at kills, clips and medkits; "
+        + fig10,
+    }
+    return TableSet("doom", budget, tables, figures, col.notes, provenance(tracker, col))
+
+
+# --- any MO-Gymnasium env (`mo:<id>`, issue 9): per-objective returns, OP-RL's weights, learning curves -----

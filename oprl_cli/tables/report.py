@@ -1,0 +1,94 @@
+"""Rendering (markdown, csv, latex), provenance and the README index of a table set."""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from oprl_cli.collect import MISSING, Collected
+from oprl_cli.runner import experiment_name
+from oprl_cli.tracking import Tracker
+
+FORMATS = ("markdown", "csv", "latex")
+
+
+def render(frame: pd.DataFrame, fmt: str) -> str:
+    if fmt == "markdown":
+        return frame.to_markdown(index=False)
+    if fmt == "csv":
+        return frame.to_csv(index=False)
+    return frame.to_latex(index=False)
+
+
+@dataclass
+class TableSet:
+    env: str
+    budget: str
+    tables: dict[str, tuple[str, pd.DataFrame]]
+    """file stem -> (title, table)"""
+    figures: dict[str, str]
+    """file name -> caption"""
+    notes: list[str]
+    provenance: dict[str, str]
+    flags: str = ""
+    """Extra flags of the regenerating command (`--main` of an mo: env)."""
+
+
+def latest_sweep(tracker: Tracker, env: str, budget: str | None = None) -> Any | None:
+    """The newest sweep parent run of `env` (of `budget` if given), or None."""
+    sweeps = [
+        r
+        for r in tracker.search_runs(experiment_name(env))
+        if r.data.tags.get("sweep") and (budget is None or r.data.tags.get("budget") == budget)
+    ]
+    return max(sweeps, key=lambda r: r.info.start_time) if sweeps else None
+
+
+def provenance(tracker: Tracker, col: Collected) -> dict[str, str]:
+    sweep = latest_sweep(tracker, col.env, col.budget)
+    commits = sorted(
+        {
+            r.data.tags.get("git_commit", "?")
+            for r in tracker.search_runs(experiment_name(col.env))
+            if r.data.tags.get("budget") == col.budget
+        }
+    )
+    seeds = sorted({int(s) for c in col.cells.values() for s in c.runs["seed"]} if col.cells else set())
+    return {
+        "tracking store": tracker.uri,
+        "budget": col.budget,
+        "latest sweep run": sweep.info.run_id if sweep else MISSING,
+        "git commits of the runs": ", ".join(commits) or MISSING,
+        "seeds found": ", ".join(map(str, seeds)) or MISSING,
+        "generated": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+    }
+
+
+def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
+    """Write the tables in `fmt` and a README.md index with provenance; returns the files."""
+    ext = {"markdown": "md", "csv": "csv", "latex": "tex"}[fmt]
+    files = []
+    for stem, (_, frame) in ts.tables.items():
+        path = out / f"{stem}.{ext}"
+        path.write_text(render(frame, fmt) + "\n")
+        files.append(path)
+    lines = [
+        f"# {ts.env}: tables and figures ({ts.budget} budget)",
+        "",
+        f"Regenerate: `oprl table --env {ts.env}{ts.flags} --budget {ts.budget} --format {fmt} --out {out.parent} --tracking-uri {ts.provenance['tracking store']}`",
+        "",
+        "## Provenance",
+        "",
+    ]
+    lines += [f"- {k}: {v}" for k, v in ts.provenance.items()]
+    for stem, (title, frame) in ts.tables.items():
+        lines += ["", f"## {title}", "", f"File: `{stem}.{ext}`", "", frame.to_markdown(index=False)]
+    lines += ["", "## Figures", ""] + [f"- `{name}`: {caption}" for name, caption in ts.figures.items()]
+    lines += ["", "## Notes", ""] + ([f"- {n}" for n in ts.notes] or ["- every expected run was found"])
+    readme = out / "README.md"
+    readme.write_text("\n".join(lines) + "\n")
+    return [*files, readme]
