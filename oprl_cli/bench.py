@@ -12,6 +12,7 @@ Every figure is the median of `repeats` runs with its spread (min-max). Sections
 - tracking: the share of a quick run's wall time spent in MLflow calls;
 - memory: peak resident memory of a quick run and of a sweep worker.
 Results go to `<out>/bench.json`, `<out>/README.md`, and an MLflow run of experiment `oprl-bench`.
+The delivery and doom sections live in bench_envs.py, the population section in bench_population.py.
 """
 
 from __future__ import annotations
@@ -110,217 +111,10 @@ def _median_time(fn: Callable[[], Any], repeats: int) -> list[float]:
     return out
 
 
-# -- charging & delivery -------------------------------------------------------------------------------------
-def _delivery_cfg(sizes: Sizes, scheme: str, **overrides: Any):
+def delivery_cfg(sizes: Sizes, scheme: str, **overrides: Any):
     from oprl_cli.config import resolve
 
     return resolve("delivery", "quick", {"scheme.name": scheme, "total_steps": sizes.train_steps, **overrides})
-
-
-def _raw_env_sps(cfg, steps: int, n_envs: int) -> float:
-    from oprl_cli.registry import make_env
-    from oprl_cli.vec_env import SyncVecEnv
-
-    venv = SyncVecEnv([lambda: make_env(cfg)] * n_envs)
-    venv.reset(seed=0)
-    rng = np.random.default_rng(0)
-    n = int(venv.envs[0].action_space.n)
-    actions = rng.integers(n, size=(steps // n_envs, n_envs))
-    start = time.perf_counter()
-    for a in actions:
-        venv.step(a)
-    elapsed = time.perf_counter() - start
-    venv.close()
-    return steps // n_envs * n_envs / elapsed
-
-
-def _single_env_sps(cfg, steps: int) -> float:
-    from envs import random_policy_rate
-    from oprl_cli.registry import make_env
-
-    return random_policy_rate(make_env(cfg), steps)
-
-
-def _trainer_sps(cfg) -> tuple[float, dict[str, float]]:
-    """Env steps/s of the training loop alone (no tracking; evaluation excluded) and its time shares."""
-    from oprl_cli.trainer import train
-
-    shares: dict[str, list[float]] = {}
-
-    def log(metrics: dict[str, float], step: int) -> None:
-        for k, v in metrics.items():
-            if k.startswith("perf/share_"):
-                shares.setdefault(k.removeprefix("perf/share_"), []).append(v)
-
-    result = train(cfg, log)
-    return result.env_steps / result.wall_seconds, {k: float(np.mean(v)) for k, v in shares.items()}
-
-
-def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
-    """(median seconds per learner update, env steps per update) with a full replay / real rollout."""
-    from oprl_cli.trainer import build
-    from oprl_cli.vec_env import make_vec_env
-
-    info, scheme, learner = build(cfg)
-    venv = make_vec_env(cfg)
-    obs, _ = venv.reset(seed=cfg.seed)
-    steps = 0
-    # fill the learner's storage with real transitions until an update is due
-    while True:
-        actions = learner.act([obs], [steps])[0]
-        step = venv.step(actions)
-        learner.observe(0, obs, actions, step)
-        obs = step.obs
-        before, steps = steps, steps + cfg.n_envs
-        if learner.updates_due(0, before, steps) and (cfg.learner != "dqn" or steps >= 5_000):
-            break
-    times = []
-    for _ in range(repeats):
-        batch = learner.next_batch(0)
-        start = time.perf_counter()
-        learner.update({0: batch}, [scheme])
-        times.append(time.perf_counter() - start)
-        if cfg.learner == "a2c":  # a fresh rollout for the next timing
-            while not learner.updates_due(0, 0, 0):
-                actions = learner.act([obs], [steps])[0]
-                step = venv.step(actions)
-                learner.observe(0, obs, actions, step)
-                obs = step.obs
-    venv.close()
-    if cfg.learner == "a2c":
-        per_update = cfg.a2c.n_steps * cfg.n_envs
-    else:
-        per_update = cfg.dqn.train_freq / cfg.dqn.gradient_steps
-    return float(np.median(times)), float(per_update)
-
-
-def bench_delivery(sizes: Sizes) -> list[Figure]:
-    figures = []
-    cfg = _delivery_cfg(sizes, "main")
-    single = [_single_env_sps(cfg, sizes.env_steps) for _ in range(sizes.repeats)]
-    figures.append(Figure("delivery", "raw env, 1 env (random actions)", "env steps/s", single))
-    vec = [_raw_env_sps(cfg, sizes.env_steps, 8) for _ in range(sizes.repeats)]
-    figures.append(Figure("delivery", "raw env, SyncVecEnv of 8", "env steps/s", vec))
-    seconds, per_update = _learner_ceiling(cfg, sizes.update_repeats)
-    ceiling = per_update / seconds
-    figures.append(
-        Figure(
-            "delivery",
-            "DQN learner ceiling (update alone x env steps per update)",
-            "env steps/s",
-            [ceiling],
-            notes=f"one update (batch {cfg.dqn.batch_size}) {seconds * 1000:.3f} ms median of {sizes.update_repeats}",
-        )
-    )
-    schemes = {"main": {}, "fixed": {"scheme.weights": (0.7, 0.3)}, "dynamic": {"scheme.delta": 9.0}, "oprl": {}}
-    for scheme, extra in schemes.items():
-        runs = [_trainer_sps(_delivery_cfg(sizes, scheme, **extra)) for _ in range(sizes.repeats)]
-        sps = [r[0] for r in runs]
-        shares = {k: round(float(np.mean([r[1].get(k, 0.0) for r in runs])), 3) for k in runs[0][1]}
-        top = ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
-        figures.append(
-            Figure(
-                "delivery",
-                f"trainer, {scheme} / raw single env",
-                "env steps/s",
-                sps,
-                "raw env, 1 env",
-                float(np.median(single)),
-                notes=f"loop time: {top}",
-            )
-        )
-        figures.append(
-            Figure("delivery", f"trainer, {scheme} / learner ceiling", "env steps/s", sps, "learner ceiling", ceiling)
-        )
-        if scheme == "oprl":
-            balance = [r[1].get("balance", 0.0) for r in runs]
-            figures.append(
-                Figure(
-                    "delivery", "OP-RL balancer share of loop time (M = 300)", "share", balance, notes="target < 20%"
-                )
-            )
-    return figures
-
-
-# -- Doom ----------------------------------------------------------------------------------------------------
-def bench_doom(sizes: Sizes) -> list[Figure]:
-    from envs.doom.report import parallel_steps_per_second
-    from oprl_cli.config import resolve
-
-    cores = sorted(os.sched_getaffinity(0))
-    # each in a fresh process pinned with its engine to one core (run in this process after the other
-    # sections, the same loop gave about half: 2,352 vs 5,155 env steps/s per process)
-    one = [parallel_steps_per_second(cores[:1], sizes.doom_env_steps) for _ in range(sizes.repeats)]
-    figures = [Figure("doom", "raw env, 1 pinned process", "env steps/s", one)]
-    if len(cores) >= 2:
-        two = [parallel_steps_per_second(cores[:2], sizes.doom_env_steps) for _ in range(sizes.repeats)]
-        figures.append(
-            Figure(
-                "doom", "raw env, 2 pinned processes (total)", "env steps/s", two, "2 x one process", 2 * np.median(one)
-            )
-        )
-        raw_limit, raw_name = float(np.median(two)), "raw env, 2 pinned processes"
-    else:
-        raw_limit, raw_name = float(np.median(one)), "raw env, 1 pinned process"
-    default = resolve("doom", "quick", _doom_main(sizes))
-    # issue 8's cut: a second torch thread for the learner while the env workers wait (with OpenMP's idle
-    # spin shortened, oprl_cli/__init__.py); one thread, the setting before the cut, is measured beside it
-    variants = [(f"torch_threads={default.torch_threads}", default)]
-    if default.torch_threads != 1:
-        variants.append(("torch_threads=1", resolve("doom", "quick", {**_doom_main(sizes), "torch_threads": 1})))
-    ceilings = {}
-    for label, cfg in variants:
-        seconds, per_update = _learner_ceiling(cfg, max(5, sizes.update_repeats // 5))
-        ceilings[label] = per_update / seconds
-        figures.append(
-            Figure(
-                "doom",
-                f"A2C learner ceiling, {label} (update alone x env steps per update)",
-                "env steps/s",
-                [ceilings[label]],
-                notes=f"one update ({cfg.a2c.n_steps} steps x {cfg.n_envs} envs) {seconds * 1000:.1f} ms median",
-            )
-        )
-    # interleaved (A, B, A, B, ...): a slower spell of this shared machine hits both settings alike
-    runs: dict[str, list[tuple[float, dict[str, float]]]] = {label: [] for label, _ in variants}
-    for _ in range(sizes.repeats):
-        for label, cfg in variants:
-            runs[label].append(_trainer_sps(cfg))
-    for label, cfg in variants:
-        sps = [r[0] for r in runs[label]]
-        shares = {k: float(np.mean([r[1].get(k, 0.0) for r in runs[label]])) for k in runs[label][0][1]}
-        top = ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
-        note = f"16 envs, {cfg.env_workers} env workers; loop time: {top}; target >= 1,500 env steps/s"
-        figures.append(
-            Figure("doom", f"A2C trainer (main), {label} / {raw_name}", "env steps/s", sps, raw_name, raw_limit, note)
-        )
-        figures.append(
-            Figure(
-                "doom",
-                f"A2C trainer (main), {label} / its learner ceiling",
-                "env steps/s",
-                sps,
-                "ceiling",
-                ceilings[label],
-            )  # fmt: skip
-        )
-    if len(variants) == 2:
-        (new_label, _), (old_label, _) = variants
-        ratio = float(np.median([r[0] for r in runs[new_label]]) / np.median([r[0] for r in runs[old_label]]))
-        figures.append(
-            Figure(
-                "doom",
-                f"A2C trainer speed-up, {new_label} over {old_label} (issue 8's cut)",
-                "ratio",
-                [ratio],
-                notes="medians of the interleaved runs above",
-            )
-        )
-    return figures
-
-
-def _doom_main(sizes: Sizes) -> dict[str, Any]:
-    return {"scheme.name": "main", "total_steps": sizes.doom_train_steps}
 
 
 # -- OP-RL balancer ------------------------------------------------------------------------------------------
@@ -421,7 +215,7 @@ def bench_tracking(sizes: Sizes) -> list[Figure]:
             tracker.experiment_id("oprl-delivery")  # the store exists, as after the first run
             timed = _TimedClient(tracker.client)
             tracker.client = timed
-            cfg = _delivery_cfg(sizes, "oprl", seed=r)
+            cfg = delivery_cfg(sizes, "oprl", seed=r)
             start = time.perf_counter()
             execute(cfg, tracker, "oprl bench")
             wall = time.perf_counter() - start
@@ -471,6 +265,18 @@ def bench_memory(sizes: Sizes) -> list[Figure]:
             notes="6 eq. (10) children on 2 workers; the largest of these is the worker's peak",
         ),
     ]
+
+
+def bench_delivery(sizes: Sizes) -> list[Figure]:
+    from oprl_cli.bench_envs import bench_delivery as bench
+
+    return bench(sizes)
+
+
+def bench_doom(sizes: Sizes) -> list[Figure]:
+    from oprl_cli.bench_envs import bench_doom as bench
+
+    return bench(sizes)
 
 
 def bench_population(sizes: Sizes) -> list[Figure]:
