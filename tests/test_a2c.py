@@ -33,7 +33,7 @@ def test_n_step_returns_by_hand():
 
 def test_truncation_bootstraps_from_the_true_final_observation():
     cfg = tiny_a2c(n_envs=2)
-    info, scheme, learner = build(cfg)
+    learner = build(cfg)[2].learner  # the A2C inside its population of one (learners/base.py: SingleMember)
     venv = SyncVecEnv([lambda: make_env(cfg)] * 2)
     obs, _ = venv.reset(seed=0)
     learner.act(obs, 0)
