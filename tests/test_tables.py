@@ -1,6 +1,5 @@
 """Tables and figures from a real store filled by a tiny real sweep; the statistics are in test_stats.py."""
 
-
 import pandas as pd
 import pytest
 from test_sweep import tiny_experiments
