@@ -59,9 +59,9 @@ class ReplayBuffer:
         """`member`'s batch indices, drawn from its own RNG (the same draws as a single run's)."""
         return rng.integers(0, self.size[member], size=batch_size)
 
-    def gather(self, idx: np.ndarray, members: np.ndarray | None = None) -> ReplaySamples:
-        """The batch of `idx` [P', batch] for `members` (default: all, in order): fields [P', batch, ...]."""
-        rows = (np.arange(self.members) if members is None else members)[:, None]
+    def gather(self, idx: np.ndarray) -> ReplaySamples:
+        """The batch of `idx` [P, batch] (row m: member m's indices): fields [P, batch, ...]."""
+        rows = np.arange(self.members)[:, None]
         return ReplaySamples(*(torch.from_numpy(getattr(self, f)[rows, idx]) for f in FIELDS))
 
     def member_state(self, member: int) -> dict[str, object]:

@@ -25,7 +25,7 @@ from oprl_cli import obs as obs_util
 from oprl_cli.balance import RewardScheme, Trajectory, has_network, make_scheme
 from oprl_cli.config import RunConfig
 from oprl_cli.learners.a2c import A2C
-from oprl_cli.learners.base import Learner, SingleMember
+from oprl_cli.learners.base import Learner, SingleMember, first_bad_parameter
 from oprl_cli.learners.dqn import DQN, DQNMember
 from oprl_cli.learners.networks import QNetwork
 from oprl_cli.registry import EnvInfo, env_info, make_env
@@ -301,10 +301,9 @@ class _Member:
         bad = learner.bad_parameter(self.index)
         if bad is not None:
             raise Diverged(f"non-finite parameter learner.{bad} at env step {self.env_steps}")
-        if has_network(self.scheme):
-            for pname, param in self.scheme.net.named_parameters():
-                if not torch.isfinite(param).all():
-                    raise Diverged(f"non-finite parameter weight_net.{pname} at env step {self.env_steps}")
+        bad = first_bad_parameter(self.scheme.net) if has_network(self.scheme) else None
+        if bad is not None:
+            raise Diverged(f"non-finite parameter weight_net.{bad} at env step {self.env_steps}")
 
     @contextmanager
     def own_torch_rng(self, solo: bool) -> Iterator[None]:

@@ -129,8 +129,10 @@ class SingleMember:
         return first_bad_parameter(self.learner.module())
 
 
-def first_bad_parameter(module: torch.nn.Module) -> str | None:
+def first_bad_parameter(module: torch.nn.Module, member: int | None = None) -> str | None:
+    """The name of `module`'s first parameter holding a NaN or Inf (only row `member` of each parameter
+    when given: a stacked population network), or None."""
     for name, param in module.named_parameters():
-        if not torch.isfinite(param).all():
+        if not torch.isfinite(param if member is None else param[member]).all():
             return name
     return None

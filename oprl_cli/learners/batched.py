@@ -19,6 +19,16 @@ from torch import nn
 from oprl_cli.learners.networks import BoxScaler, QNetwork
 
 
+def stacked_mlp(h: torch.Tensor, layers: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """G stacked MLPs on h [G, N, in]: `baddbmm` per (weight [G, in, out], bias [G, 1, out]) layer, ReLU
+    between layers, none after the last."""
+    for i, (w, b) in enumerate(layers):
+        h = torch.baddbmm(b, h, w)
+        if i < len(layers) - 1:
+            h = torch.relu(h)
+    return h
+
+
 class BatchedQ(nn.Module):
     """P copies of `QNetwork` on a flat Box: a BoxScaler, then Linear+ReLU layers, over [P, N, obs_dim].
 
@@ -42,10 +52,6 @@ class BatchedQ(nn.Module):
         self.flat = nn.Parameter(torch.stack(rows))
         self.keys = [k for k in templates[0].state_dict() if k.startswith("head.")]
 
-    @property
-    def members(self) -> int:
-        return self.low.shape[0]
-
     def layers(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """(weight [P', in, out], bias [P', 1, out]) views of `flat` [P', n_params], layer by layer."""
         out, offset, weights = [], 0, []
@@ -60,13 +66,7 @@ class BatchedQ(nn.Module):
     def forward(self, obs: torch.Tensor, members: slice | None = None) -> torch.Tensor:
         """[P', N, obs_dim] -> [P', N, n_actions] for the members in `members` (default all)."""
         sel = members if members is not None else slice(None)
-        h = (obs - self.low[sel]) * self.scale[sel]
-        layers = self.layers(self.flat[sel])
-        for i, (w, b) in enumerate(layers):
-            h = torch.baddbmm(b, h, w)
-            if i < len(layers) - 1:
-                h = torch.relu(h)
-        return h
+        return stacked_mlp((obs - self.low[sel]) * self.scale[sel], self.layers(self.flat[sel]))
 
     def member_state(self, m: int) -> dict[str, torch.Tensor]:
         """Member m as a `QNetwork.state_dict()` (what a single run saves as policy.pt)."""
@@ -120,12 +120,7 @@ class StackedWeightNets:
             self.key, self.stacked = key, (low, scale, layers)
         low, scale, layers = self.stacked
         onehot = torch.nn.functional.one_hot(actions.long(), nets[0].n_actions).float()
-        h = torch.cat([(obs - low) * scale, onehot], dim=-1)
-        for i, (w, b) in enumerate(layers):
-            h = torch.baddbmm(b, h, w)
-            if i < len(layers) - 1:
-                h = torch.relu(h)
-        return torch.softmax(h, dim=-1)
+        return torch.softmax(stacked_mlp(torch.cat([(obs - low) * scale, onehot], dim=-1), layers), dim=-1)
 
 
 def clip_member_grads(params: Sequence[torch.Tensor], max_norm: torch.Tensor) -> None:

@@ -19,6 +19,7 @@ from torch.nn import functional as F
 from oprl_cli.balance.base import RewardScheme
 from oprl_cli.buffers import ReplayBuffer, ReplaySamples
 from oprl_cli.config import DQNConfig
+from oprl_cli.learners.base import first_bad_parameter
 from oprl_cli.learners.batched import BatchedQ, MemberAdam, StackedWeightNets, clip_member_grads, stackable_weight_net
 from oprl_cli.learners.networks import QNetwork
 from oprl_cli.registry import EnvInfo
@@ -201,7 +202,4 @@ class DQN:
         """The envs restarted (resume without saved envs): nothing to do, the replay holds whole transitions."""
 
     def bad_parameter(self, m: int) -> str | None:
-        for name, param in self.q.named_parameters():
-            if not torch.isfinite(param[m]).all():
-                return name
-        return None
+        return first_bad_parameter(self.q, m)
