@@ -21,12 +21,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from oprl_cli.config import ConfigError
 
-FORMAT = 1
-"""Bumped when the layout of a checkpoint changes; older ones are refused with a message."""
+FORMAT = 2
+"""Bumped when the layout of a checkpoint changes; older ones are refused with a message. The layout each
+format stands for is pinned by tests/checkpoint_layout.json (tests/test_checkpoint.py): a layout change
+without a bump fails the suite. 2: DQN's Adam state as one flat row per member (issue 17)."""
 
 _NAME = re.compile(r"^ckpt-(\d{12})\.pt$")
 
@@ -94,6 +97,19 @@ def load_latest(directory: Path) -> Loaded | None:
             continue
         return Loaded(state, path, skipped)
     raise ConfigError(f"no readable checkpoint in {directory}: " + "; ".join(skipped))
+
+
+def layout(value: Any) -> Any:
+    """The structure of a checkpoint state, independent of its numbers: dict keys, list/tuple element
+    structure (of the first element: episode lists vary in length), dtype and number of dimensions of
+    each tensor or array, the type name of any other leaf."""
+    if isinstance(value, dict):
+        return {str(k): layout(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [type(value).__name__, layout(value[0]) if value else None]
+    if isinstance(value, torch.Tensor | np.ndarray):
+        return f"{type(value).__name__}:{value.dtype}:{value.ndim}d"
+    return type(value).__name__
 
 
 def remove(directory: Path) -> None:
