@@ -1,4 +1,6 @@
-"""The `oprl` command line. Each command builds a config and calls library code."""
+"""The `oprl` command line: train, eval, compare, bench and the entry point (runs, table and export are
+in cli_results.py; the app, consoles and common options in cli_common.py). Each command builds a config
+and calls library code."""
 
 from __future__ import annotations
 
@@ -8,10 +10,20 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from oprl_cli.cli_common import (
+    MainObjective,
+    TrackingUri,
+    app,
+    console,
+    err,
+    fail,
+    main_override,
+    open_tracker,
+    rich_table,
+)
 from oprl_cli.config import COMPARISONS, ConfigError, parse_set, resolve
 
 try:  # recent Typer vendors its own copy of click
@@ -19,66 +31,12 @@ try:  # recent Typer vendors its own copy of click
 except ImportError:  # pragma: no cover
     from click.exceptions import NoArgsIsHelpError, UsageError
 
-app = typer.Typer(
-    add_completion=False,
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    help="OP-RL: learn state-dependent weights of auxiliary rewards; train, compare, tabulate.",
-)
-console = Console()
-err = Console(stderr=True)
-
-MainObjective = Annotated[
-    str | None,
-    typer.Option(
-        "--main",
-        help="mo:<id> envs: the main objective, by name or index [default: 0]; the others are auxiliaries.",
-    ),
-]
-TrackingUri = Annotated[
-    str | None,
-    typer.Option(
-        "--tracking-uri",
-        envvar="MLFLOW_TRACKING_URI",
-        help="MLflow tracking URI [default: sqlite store under ./mlruns/].",
-    ),
-]
-
-
-def fail(message: str, code: int = 2) -> typer.Exit:
-    """One line on stderr, no traceback."""
-    err.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
-    return typer.Exit(code)
-
-
-def _main_override(env: str | None, main: str | None) -> dict[str, Any]:
-    """`--main` as the `mo.main` setting; only mo: envs have a choice (the paper fixes delivery's and doom's)."""
-    from envs.mo import is_mo
-
-    if main is None:
-        return {}
-    if not is_mo(env or ""):
-        raise ConfigError(
-            f"--main {main!r} is for mo:<gymnasium id> envs; {env or 'delivery'}'s main objective is fixed (objective 0)"
-        )
-    return {"mo.main": main}
-
 
 def _parse_weights(text: str) -> tuple[float, ...]:
     try:
         return tuple(float(part) for part in text.split(","))
     except ValueError:
         raise ConfigError(f"--weights {text!r}: expected comma-separated numbers, e.g. 0.7,0.3") from None
-
-
-def _tracker(uri: str | None):
-    """The store or server of `--tracking-uri`; one line and exit 2 when it cannot be opened."""
-    from oprl_cli.tracking import Tracker
-
-    try:
-        return Tracker(uri)
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
 
 
 @app.command()
@@ -125,10 +83,10 @@ def train(
                 raise ConfigError(f"--resume continues a run with its own settings; drop {', '.join(extra)}")
             from oprl_cli.runner import resume_config
 
-            tracker = _tracker(tracking_uri)
+            tracker = open_tracker(tracking_uri)
             cfg = resume_config(tracker, resume, env)
         else:
-            overrides: dict[str, Any] = {"scheme.name": scheme or "main", **_main_override(env, main)}
+            overrides: dict[str, Any] = {"scheme.name": scheme or "main", **main_override(env, main)}
             if weights is not None:
                 overrides["scheme.weights"] = _parse_weights(weights)
             for flag, value in (
@@ -142,7 +100,7 @@ def train(
                     overrides[flag] = value
             overrides.update(parse_set(item) for item in set_ or [])
             cfg = resolve(env or "delivery", budget or "quick", overrides, experiments)
-            tracker = _tracker(tracking_uri)
+            tracker = open_tracker(tracking_uri)
     except ConfigError as exc:
         raise fail(str(exc)) from None
 
@@ -232,7 +190,7 @@ def eval_(
     from oprl_cli.runner import evaluate_run
 
     try:
-        cfg, evaluation, _ = evaluate_run(_tracker(tracking_uri), run_id, episodes, record=record)
+        cfg, evaluation, _ = evaluate_run(open_tracker(tracking_uri), run_id, episodes, record=record)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     table = Table(title=f"{cfg.run_name}  (run {run_id}), {episodes} greedy episode(s)")
@@ -332,9 +290,9 @@ def compare(
     if backend == "ray" and workers is not None:
         raise fail("--workers is for the local backend; with --backend ray set --cpus-per-child")
     try:
-        overrides = _main_override(env, main)
+        overrides = main_override(env, main)
         children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments, overrides, what)]
-        tracker = _tracker(tracking_uri)
+        tracker = open_tracker(tracking_uri)
         runner = RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
     except ConfigError as exc:
         raise fail(str(exc)) from None
@@ -381,103 +339,6 @@ def compare(
 
 
 @app.command()
-def runs(
-    env: Annotated[str, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id>.")] = "delivery",
-    budget: Annotated[str | None, typer.Option(help="Only runs of this budget.")] = None,
-    out: Annotated[
-        Path | None, typer.Option(help="Also write the listing and the per-setting summary as markdown.")
-    ] = None,
-    tracking_uri: TrackingUri = None,
-) -> None:
-    """List finished runs with their greedy evaluation, read from MLflow (never trains)."""
-    from oprl_cli.collect import runs_frame, summary_frame
-    from oprl_cli.config import ENV_CHOICES, known_env
-    from oprl_cli.registry import probe
-
-    if not known_env(env):
-        raise fail(f"unknown env {env!r}; allowed: {ENV_CHOICES}")
-    tracker = _tracker(tracking_uri)
-    frame = runs_frame(tracker, env, budget)
-    if frame.empty:
-        raise fail(f"no finished {env} runs{f' of budget {budget}' if budget else ''} in {tracker.uri}", 1)
-    try:
-        info = probe(env)
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
-    summary = summary_frame(frame, info.objective_names)
-    frame = frame.drop(columns=["config_hash", "start_time"])
-    console.print(frame.drop(columns=["run_id"]).to_string(index=False), markup=False, soft_wrap=True)
-    console.print(summary.round(2).to_string(index=False), markup=False, soft_wrap=True)
-    if out:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(
-            f"# {env} runs{f' (budget {budget})' if budget else ''}\n\n"
-            f"Regenerate: `oprl runs --env {env}{f' --budget {budget}' if budget else ''} --tracking-uri {tracker.uri} --out {out}`\n\n"
-            f"## Per setting (greedy evaluation, over seeds)\n\n{summary.round(2).to_markdown(index=False)}\n\n"
-            f"## Runs\n\n{frame.to_markdown(index=False)}\n"
-        )
-        console.print(f"wrote {out}", markup=False)
-
-
-def _rich_table(title: str, frame) -> Table:
-    from rich.markup import escape
-
-    table = Table(title=escape(title), title_justify="left", show_lines=False)
-    for col in frame.columns:
-        table.add_column(str(col), overflow="fold")
-    for row in frame.itertuples(index=False):
-        table.add_row(*(str(v) for v in row))
-    return table
-
-
-@app.command()
-def table(
-    env: Annotated[str, typer.Option(help="Environment: delivery, doom, all, or mo:<gymnasium id>.")] = "delivery",
-    main: MainObjective = None,
-    format: Annotated[str, typer.Option("--format", help="Table files: markdown, csv or latex.")] = "markdown",
-    out: Annotated[Path, typer.Option(help="Results folder; tables go to <out>/<env>/.")] = Path("results"),
-    budget: Annotated[str | None, typer.Option(help="Budget of the runs [default: that of the newest sweep].")] = None,
-    tracking_uri: TrackingUri = None,
-    experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
-) -> None:
-    """Regenerate the paper's tables and figures from tracked runs (never trains)."""
-    from oprl_cli.tables import BUILDERS, FORMATS, builder, folder, latest_sweep, write
-
-    envs = list(BUILDERS) if env == "all" else [env]
-    try:
-        overrides = _main_override(env, main)
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
-    for name in envs:
-        if builder(name) is None:
-            raise fail(f"unknown env {name!r} for tables; allowed: {', '.join(BUILDERS)}, all, mo:<gymnasium id>")
-    if format not in FORMATS:
-        raise fail(f"--format {format!r}: allowed: {', '.join(FORMATS)}")
-    try:
-        from oprl_cli.config import check_experiments
-
-        for name in envs:  # the whole experiments file is checked before anything is opened or written
-            check_experiments(name, experiments, overrides)
-        tracker = _tracker(tracking_uri)
-        for name in envs:
-            newest = latest_sweep(tracker, name)
-            chosen = budget or (newest.data.tags.get("budget", "quick") if newest else "quick")
-            target = out / folder(name, overrides)
-            ts = builder(name, overrides)(tracker, chosen, target, experiments)
-            for title, frame in ts.tables.values():
-                console.print(_rich_table(title, frame))
-            for note in ts.notes:
-                console.print(f"note: {note}", markup=False)
-            files = write(ts, target, format)
-            console.print(f"wrote {len(files)} files and {len(ts.figures)} figures to {target}/", markup=False)
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
-    from oprl_cli.tracking import ui_command
-
-    console.print(f"browse the runs:  {ui_command(tracker.uri)}", markup=False, soft_wrap=True)
-
-
-@app.command()
 def bench(
     quick: Annotated[bool, typer.Option("--quick", help="Small sizes: the whole bench in a few minutes.")] = False,
     only: Annotated[
@@ -494,7 +355,7 @@ def bench(
     for name in sections:
         if name not in SECTIONS:
             raise fail(f"--only {name!r}: unknown section; allowed: {', '.join(SECTIONS)}")
-    tracker = _tracker(tracking_uri)
+    tracker = open_tracker(tracking_uri)
     command = shlex.join(["oprl", *sys.argv[1:]])
     sizes = Sizes.quick() if quick else Sizes()
     result = run(sections, sizes, lambda name: console.print(f"bench: {name} ...", markup=False))
@@ -513,8 +374,11 @@ def bench(
     import pandas as pd
 
     frame = pd.DataFrame([f.row() for f in result.figures])[["figure", "median", "min", "max", "unit", "ratio"]]
-    console.print(_rich_table("oprl bench (median, min-max of repeats; ratio = median / limit)", frame))
+    console.print(rich_table("oprl bench (median, min-max of repeats; ratio = median / limit)", frame))
     console.print(f"wrote {', '.join(str(p) for p in files)}; MLflow run {handle.run_id}", markup=False, soft_wrap=True)
+
+
+from oprl_cli import cli_results  # noqa: E402, F401  (registers runs, table, export on `app`, listed after these)
 
 
 def main() -> None:

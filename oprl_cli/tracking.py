@@ -227,8 +227,11 @@ class Tracker:
         return RunHandle(self.client, run_id), run
 
     def download_text(self, run_id: str, path: str) -> str:
+        return self.download_bytes(run_id, path).decode()
+
+    def download_bytes(self, run_id: str, path: str) -> bytes:
         with tempfile.TemporaryDirectory() as tmp:
-            return Path(self.client.download_artifacts(run_id, path, tmp)).read_text()
+            return Path(self.client.download_artifacts(run_id, path, tmp)).read_bytes()
 
     def metric_keys(self, run_id: str) -> list[str]:
         """The keys of every metric the run logged."""

@@ -115,3 +115,32 @@ def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure
     )
     assert "missing run: delivery__oprl__M12-K6__s0 (ablation grid tight-bounds)" in ts.notes
     assert (tmp_path / "balancer.png").stat().st_size > 10_000 and "before-fixes" in ts.figures["balancer.png"]
+
+
+def test_an_archive_of_the_store_gives_the_same_tables_and_answers_its_reads(swept, tmp_path):
+    from oprl_cli.archive import Archive, export
+
+    tmp, path, store = swept
+    tracker = Tracker(store)
+    count = export(tracker, "delivery", "tiny", tmp_path / "runs.json.gz")
+    archive = Archive(tmp_path / "runs.json.gz")
+    live = delivery_tables(tracker, "tiny", tmp_path / "live", path)
+    replay = delivery_tables(archive, "tiny", tmp_path / "archived", path)
+    assert live.tables.keys() == replay.tables.keys() and live.notes == replay.notes
+    for stem, (_title, frame) in live.tables.items():
+        pd.testing.assert_frame_equal(frame, replay.tables[stem][1], obj=stem)
+    assert replay.provenance["tracking store"] == f"archive:{tmp_path / 'runs.json.gz'}"
+    assert replay.provenance["latest sweep run"] == live.provenance["latest sweep run"]
+    assert set(replay.figures) == set(live.figures)
+    # every FINISHED child and sweep run of the budget, with the artifacts the tables open
+    children = [r for r in tracker.search_runs("oprl-delivery") if "config_hash" in r.data.tags]
+    assert count == len(archive.search_runs("oprl-delivery")) and count > len(children) > 10
+    run = next(r for r in children if r.data.tags["scheme"] == "oprl")
+    rid = run.info.run_id
+    assert archive.download_text(rid, "config.toml") == tracker.download_text(rid, "config.toml")
+    assert archive.metric_keys(rid) == tracker.metric_keys(rid)
+    for key in ("rollout/deliveries", "eval/deliveries"):
+        assert archive.metric_history(rid, key)[-5:] == tracker.metric_history(rid, key)[-5:]
+    policy = archive.download_torch(rid, "policy.pt")
+    assert all((policy[k] == v).all() for k, v in tracker.download_torch(rid, "policy.pt").items())
+    assert archive.search_runs("oprl-doom") == []

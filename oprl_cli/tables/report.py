@@ -58,13 +58,17 @@ def provenance(tracker: Tracker, col: Collected) -> dict[str, str]:
         }
     )
     seeds = sorted({int(s) for c in col.cells.values() for s in c.runs["seed"]} if col.cells else set())
+    exported = getattr(tracker, "exported", None)  # an archive (oprl_cli/archive.py): its tables are reproducible
     return {
         "tracking store": tracker.uri,
+        **({"exported from": f"{tracker.exported_from} at {exported}"} if exported else {}),
         "budget": col.budget,
         "latest sweep run": sweep.info.run_id if sweep else MISSING,
         "git commits of the runs": ", ".join(commits) or MISSING,
         "seeds found": ", ".join(map(str, seeds)) or MISSING,
-        "generated": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "generated": f"from the archive exported at {exported}"
+        if exported
+        else dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
     }
 
 
@@ -76,10 +80,14 @@ def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
         path = out / f"{stem}.{ext}"
         path.write_text(render(frame, fmt) + "\n")
         files.append(path)
+    source = ts.provenance["tracking store"]
+    flag = (
+        f"--archive {source.removeprefix('archive:')}" if source.startswith("archive:") else f"--tracking-uri {source}"
+    )
     lines = [
         f"# {ts.env}: tables and figures ({ts.budget} budget)",
         "",
-        f"Regenerate: `oprl table --env {ts.env}{ts.flags} --budget {ts.budget} --format {fmt} --out {out.parent} --tracking-uri {ts.provenance['tracking store']}`",
+        f"Regenerate: `oprl table --env {ts.env}{ts.flags} --budget {ts.budget} --format {fmt} --out {out.parent} {flag}`",
         "",
         "## Provenance",
         "",

@@ -1,0 +1,146 @@
+"""A compact, committable export of the runs a table set reads, and a read-only store over it.
+
+`oprl export` writes, for every FINISHED child run of one env and budget and for their sweep runs: the
+run's name, status, start time, tags, params and final metrics, the small artifacts the tables open
+(`ARTIFACTS`, each up to `MAX_ARTIFACT_BYTES`), and every metric history, downsampled to about
+`MAX_POINTS` points (always keeping the last `KEEP_LAST` points, the minimum and the maximum, so what
+the tables compute from a history — its last episodes, its best value — is exact). One gzip'd JSON
+file, written deterministically (sorted, no timestamp in the gzip header), a few MB for a paper sweep.
+
+`Archive` answers the read calls of `tracking.Tracker` that `oprl_cli.tables` makes (search_runs,
+download_text, download_torch, metric_keys, metric_history), so `oprl table --archive FILE` rebuilds the
+committed tables from the repository alone, with no tracking store.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import gzip
+import io
+import json
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import torch
+
+from oprl_cli.config import ConfigError
+from oprl_cli.runner import experiment_name
+from oprl_cli.tracking import Tracker
+
+FORMAT = 1
+ARTIFACTS = ("config.toml", "eval_trace.csv", "policy.pt")
+"""What the tables open: the run's config, its greedy trace, its policy (delivery's policy maps)."""
+MAX_ARTIFACT_BYTES = 256_000
+"""Larger artifacts (e.g. Doom's CNN policy) are left out; no table opens them."""
+MAX_POINTS, KEEP_LAST = 200, 20
+
+
+def downsample(points: list[tuple[int, float]]) -> list[tuple[int, float]]:
+    """At most ~MAX_POINTS evenly spaced points, plus the last KEEP_LAST, the minimum and the maximum."""
+    n = len(points)
+    if n <= MAX_POINTS + KEEP_LAST:
+        return points
+    values = [v for _, v in points]
+    keep = {round(i * (n - KEEP_LAST - 1) / (MAX_POINTS - 1)) for i in range(MAX_POINTS)}
+    keep |= set(range(n - KEEP_LAST, n)) | {values.index(min(values)), values.index(max(values))}
+    return [points[i] for i in sorted(keep)]
+
+
+def _record(tracker: Tracker, run: Any) -> dict[str, Any]:
+    rid = run.info.run_id
+    artifacts = {}
+    listed = {a.path: a.file_size for a in tracker.client.list_artifacts(rid)}
+    for name in ARTIFACTS:
+        if name in listed and (listed[name] or 0) <= MAX_ARTIFACT_BYTES:
+            artifacts[name] = base64.b64encode(tracker.download_bytes(rid, name)).decode()
+    return {
+        "run_id": rid,
+        "run_name": run.info.run_name,
+        "status": run.info.status,
+        "start_time": run.info.start_time,
+        "tags": dict(sorted(run.data.tags.items())),
+        "params": dict(sorted(run.data.params.items())),
+        "metrics": dict(sorted(run.data.metrics.items())),
+        "histories": {k: downsample(tracker.metric_history(rid, k)) for k in sorted(run.data.metrics)},
+        "artifacts": artifacts,
+    }
+
+
+def export(tracker: Tracker, env: str, budget: str, path: Path) -> int:
+    """Write the archive of `env`'s FINISHED child runs of `budget` and its sweep runs; returns the run count."""
+    runs = [
+        r
+        for r in tracker.search_runs(experiment_name(env))
+        if r.data.tags.get("budget") == budget
+        and (r.data.tags.get("sweep") or ("config_hash" in r.data.tags and r.info.status == "FINISHED"))
+    ]
+    if not any("config_hash" in r.data.tags for r in runs):
+        raise ConfigError(f"no FINISHED run of {env} at budget {budget!r} in tracking store {tracker.uri}")
+    body = {
+        "format": FORMAT,
+        "env": env,
+        "budget": budget,
+        "exported from": tracker.uri,
+        "exported": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "runs": sorted((_record(tracker, r) for r in runs), key=lambda r: (r["start_time"], r["run_id"])),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0, filename="") as f:
+        f.write(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
+    tmp.replace(path)  # never a half-written archive under the final name
+    return len(runs)
+
+
+class Archive:
+    """A read-only store over an exported archive, with the reads the table builders make."""
+
+    def __init__(self, path: Path):
+        try:
+            with gzip.open(path, "rt") as f:
+                body = json.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"--archive {path}: no such file") from None
+        except (OSError, EOFError, ValueError) as exc:
+            raise ConfigError(f"--archive {path}: not a readable oprl archive ({type(exc).__name__})") from None
+        if not isinstance(body, dict) or body.get("format") != FORMAT:
+            raise ConfigError(f"--archive {path}: not an oprl archive of format {FORMAT}")
+        self.path, self.env, self.budget = path, body["env"], body["budget"]
+        self.uri = f"archive:{path}"
+        self.exported_from, self.exported = body["exported from"], body["exported"]
+        self.records = {r["run_id"]: r for r in body["runs"]}
+
+    def search_runs(self, experiment: str, filter_string: str = "") -> list[Any]:
+        if filter_string:
+            raise ValueError("an archive answers no filters")
+        if experiment != experiment_name(self.env):
+            return []
+        return [
+            SimpleNamespace(
+                info=SimpleNamespace(
+                    run_id=r["run_id"], run_name=r["run_name"], status=r["status"], start_time=r["start_time"]
+                ),
+                data=SimpleNamespace(tags=r["tags"], params=r["params"], metrics=r["metrics"]),
+            )
+            for r in self.records.values()
+        ]
+
+    def _artifact(self, run_id: str, name: str) -> bytes:
+        record = self.records[run_id]
+        if name not in record["artifacts"]:
+            raise ConfigError(f"{self.uri}: run {record['run_name']} has no exported artifact {name!r}")
+        return base64.b64decode(record["artifacts"][name])
+
+    def download_text(self, run_id: str, path: str) -> str:
+        return self._artifact(run_id, path).decode()
+
+    def download_torch(self, run_id: str, path: str) -> Any:
+        return torch.load(io.BytesIO(self._artifact(run_id, path)), weights_only=True)
+
+    def metric_keys(self, run_id: str) -> list[str]:
+        return sorted(self.records[run_id]["metrics"])
+
+    def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]:
+        return [(int(s), float(v)) for s, v in self.records[run_id]["histories"].get(key, [])]

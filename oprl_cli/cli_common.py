@@ -1,0 +1,87 @@
+"""What every `oprl` command shares: the Typer app, the consoles, the common options, one-line errors.
+
+cli.py (train, eval, compare, bench, the entry point) and cli_results.py (runs, table, export) add their
+commands to `app`; both import this module, neither imports the other's commands except cli.py, which
+imports cli_results so that its commands are registered."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from oprl_cli.config import ConfigError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="OP-RL: learn state-dependent weights of auxiliary rewards; train, compare, tabulate.",
+)
+console = Console()
+err = Console(stderr=True)
+
+MainObjective = Annotated[
+    str | None,
+    typer.Option(
+        "--main",
+        help="mo:<id> envs: the main objective, by name or index [default: 0]; the others are auxiliaries.",
+    ),
+]
+TrackingUri = Annotated[
+    str | None,
+    typer.Option(
+        "--tracking-uri",
+        envvar="MLFLOW_TRACKING_URI",
+        help="MLflow tracking URI [default: sqlite store under ./mlruns/].",
+    ),
+]
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """One line on stderr, no traceback."""
+    err.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
+    return typer.Exit(code)
+
+
+def main_override(env: str | None, main: str | None) -> dict[str, Any]:
+    """`--main` as the `mo.main` setting; only mo: envs have a choice (the paper fixes delivery's and doom's)."""
+    from envs.mo import is_mo
+
+    if main is None:
+        return {}
+    if not is_mo(env or ""):
+        raise ConfigError(
+            f"--main {main!r} is for mo:<gymnasium id> envs; {env or 'delivery'}'s main objective is fixed (objective 0)"
+        )
+    return {"mo.main": main}
+
+
+def _parse_weights(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--weights {text!r}: expected comma-separated numbers, e.g. 0.7,0.3") from None
+
+
+def open_tracker(uri: str | None):
+    """The store or server of `--tracking-uri`; one line and exit 2 when it cannot be opened."""
+    from oprl_cli.tracking import Tracker
+
+    try:
+        return Tracker(uri)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+
+
+def rich_table(title: str, frame) -> Table:
+    from rich.markup import escape
+
+    table = Table(title=escape(title), title_justify="left", show_lines=False)
+    for col in frame.columns:
+        table.add_column(str(col), overflow="fold")
+    for row in frame.itertuples(index=False):
+        table.add_row(*(str(v) for v in row))
+    return table

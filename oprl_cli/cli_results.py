@@ -1,0 +1,153 @@
+"""`oprl runs`, `oprl table`, `oprl export`: what the store (or an exported archive) holds, read only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from oprl_cli.cli_common import MainObjective, TrackingUri, app, console, fail, main_override, open_tracker, rich_table
+from oprl_cli.config import ConfigError
+
+
+@app.command()
+def runs(
+    env: Annotated[str, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id>.")] = "delivery",
+    budget: Annotated[str | None, typer.Option(help="Only runs of this budget.")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Also write the listing and the per-setting summary as markdown.")
+    ] = None,
+    tracking_uri: TrackingUri = None,
+) -> None:
+    """List finished runs with their greedy evaluation, read from MLflow (never trains)."""
+    from oprl_cli.collect import runs_frame, summary_frame
+    from oprl_cli.config import ENV_CHOICES, known_env
+    from oprl_cli.registry import probe
+
+    if not known_env(env):
+        raise fail(f"unknown env {env!r}; allowed: {ENV_CHOICES}")
+    tracker = open_tracker(tracking_uri)
+    frame = runs_frame(tracker, env, budget)
+    if frame.empty:
+        raise fail(f"no finished {env} runs{f' of budget {budget}' if budget else ''} in {tracker.uri}", 1)
+    try:
+        info = probe(env)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    summary = summary_frame(frame, info.objective_names)
+    frame = frame.drop(columns=["config_hash", "start_time"])
+    console.print(frame.drop(columns=["run_id"]).to_string(index=False), markup=False, soft_wrap=True)
+    console.print(summary.round(2).to_string(index=False), markup=False, soft_wrap=True)
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(
+            f"# {env} runs{f' (budget {budget})' if budget else ''}\n\n"
+            f"Regenerate: `oprl runs --env {env}{f' --budget {budget}' if budget else ''} --tracking-uri {tracker.uri} --out {out}`\n\n"
+            f"## Per setting (greedy evaluation, over seeds)\n\n{summary.round(2).to_markdown(index=False)}\n\n"
+            f"## Runs\n\n{frame.to_markdown(index=False)}\n"
+        )
+        console.print(f"wrote {out}", markup=False)
+
+
+@app.command()
+def table(
+    env: Annotated[
+        str | None,
+        typer.Option(
+            help="Environment: delivery, doom, all, or mo:<gymnasium id> [default: delivery, or the archive's]."
+        ),
+    ] = None,
+    main: MainObjective = None,
+    format: Annotated[str, typer.Option("--format", help="Table files: markdown, csv or latex.")] = "markdown",
+    out: Annotated[Path, typer.Option(help="Results folder; tables go to <out>/<env>/.")] = Path("results"),
+    budget: Annotated[
+        str | None, typer.Option(help="Budget of the runs [default: that of the newest sweep, or the archive's].")
+    ] = None,
+    tracking_uri: TrackingUri = None,
+    archive: Annotated[
+        Path | None, typer.Option(help="Read the runs from this `oprl export` file instead of a tracking store.")
+    ] = None,
+    experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
+) -> None:
+    """Regenerate the paper's tables and figures from tracked runs or an exported archive (never trains)."""
+    from oprl_cli.archive import Archive
+    from oprl_cli.tables import BUILDERS, FORMATS, builder, folder, latest_sweep, write
+
+    if archive is not None and tracking_uri is not None:
+        raise fail("--archive and --tracking-uri: give one source of runs, not both")
+    try:
+        source = Archive(archive) if archive is not None else None
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    if source is not None:
+        if env not in (None, source.env):
+            raise fail(f"--env {env!r}: the archive {archive} holds runs of {source.env!r} only")
+        if budget not in (None, source.budget):
+            raise fail(f"--budget {budget!r}: the archive {archive} holds runs of budget {source.budget!r} only")
+        env, budget = source.env, source.budget
+    env = env or "delivery"
+    envs = list(BUILDERS) if env == "all" else [env]
+    try:
+        overrides = main_override(env, main)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    for name in envs:
+        if builder(name) is None:
+            raise fail(f"unknown env {name!r} for tables; allowed: {', '.join(BUILDERS)}, all, mo:<gymnasium id>")
+    if format not in FORMATS:
+        raise fail(f"--format {format!r}: allowed: {', '.join(FORMATS)}")
+    try:
+        from oprl_cli.config import check_experiments
+
+        for name in envs:  # the whole experiments file is checked before anything is opened or written
+            check_experiments(name, experiments, overrides)
+        tracker = source or open_tracker(tracking_uri)
+        for name in envs:
+            newest = latest_sweep(tracker, name)
+            chosen = budget or (newest.data.tags.get("budget", "quick") if newest else "quick")
+            target = out / folder(name, overrides)
+            ts = builder(name, overrides)(tracker, chosen, target, experiments)
+            for title, frame in ts.tables.values():
+                console.print(rich_table(title, frame))
+            for note in ts.notes:
+                console.print(f"note: {note}", markup=False)
+            files = write(ts, target, format)
+            console.print(f"wrote {len(files)} files and {len(ts.figures)} figures to {target}/", markup=False)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    if source is None:
+        from oprl_cli.tracking import ui_command
+
+        console.print(f"browse the runs:  {ui_command(tracker.uri)}", markup=False, soft_wrap=True)
+
+
+@app.command()
+def export(
+    env: Annotated[str, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id>.")] = "delivery",
+    budget: Annotated[str, typer.Option(help="Budget of the runs to export.")] = "quick",
+    out: Annotated[
+        Path | None, typer.Option(help="Archive file [default: results/<env>/runs-<budget>.json.gz].")
+    ] = None,
+    tracking_uri: TrackingUri = None,
+) -> None:
+    """Write a compact archive of the FINISHED runs of one env and budget (what `oprl table --archive` reads).
+
+    Example: oprl export --env delivery --budget paper --tracking-uri sqlite:///mlruns-paper/mlflow.db
+    """
+    from oprl_cli.archive import export as write_archive
+    from oprl_cli.tables import folder
+
+    path = out or Path("results", folder(env), f"runs-{budget}.json.gz")
+    try:
+        tracker = open_tracker(tracking_uri)
+        count = write_archive(tracker, env, budget, path)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    size = path.stat().st_size / 1e6
+    console.print(f"wrote {count} runs of {env} ({budget} budget) to {path} ({size:.1f} MB)", markup=False)
+    console.print(
+        f"rebuild the tables from it:  oprl table --archive {path} --out {path.parent.parent}",
+        markup=False,
+        soft_wrap=True,
+    )

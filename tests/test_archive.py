@@ -1,0 +1,76 @@
+"""Committed tables rebuild from the committed archives alone, byte for byte; bad archives are one-line errors.
+
+The round trip from a live store (export, then the same tables from the archive) is in test_tables.py,
+on the store its tiny sweep made."""
+
+import gzip
+
+import pytest
+from conftest import ROOT, flat, oprl_cli
+
+from oprl_cli.archive import KEEP_LAST, MAX_POINTS, downsample
+
+COMMITTED = sorted(ROOT.glob("results/**/runs*.json.gz"))
+
+
+def test_a_committed_archive_exists():
+    assert COMMITTED, "no committed archive under results/: `oprl export` the store behind a committed table"
+
+
+@pytest.mark.parametrize("archive", COMMITTED, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_committed_archive_rebuilds_its_committed_tables_byte_for_byte(archive, tmp_path):
+    rel = archive.relative_to(ROOT)
+    committed_out = rel.parent.parent  # tables sit beside their archive: <out>/<env folder>/
+    result = oprl_cli("table", "--archive", str(rel), "--out", str(tmp_path), timeout=600)
+    assert result.returncode == 0, result.stderr
+    written = sorted((tmp_path / rel.parent.name).glob("*.md"))
+    assert {p.name for p in written} >= {"README.md"} and len(written) >= 2
+    for path in written:
+        committed = ROOT / rel.parent / path.name
+        assert committed.exists(), f"{committed} is not committed"
+        text = path.read_text().replace(f"--out {tmp_path} ", f"--out {committed_out} ")
+        assert text == committed.read_text(), (
+            f"{committed} differs from what its archive rebuilds; regenerate it: "
+            f"oprl table --archive {rel} --out {committed_out}"
+        )
+
+
+def test_downsampling_keeps_the_ends_the_extremes_and_a_bounded_count():
+    points = [(i * 10, float((i * 37) % 101)) for i in range(5000)]
+    points[1234] = (12340, 999.0)
+    points[4321] = (43210, -5.0)
+    kept = downsample(points)
+    assert len(kept) <= MAX_POINTS + KEEP_LAST + 2
+    assert kept[-KEEP_LAST:] == points[-KEEP_LAST:] and kept[0] == points[0]
+    assert (12340, 999.0) in kept and (43210, -5.0) in kept
+    assert [s for s, _ in kept] == sorted({s for s, _ in kept})  # in step order, no duplicates
+    short = points[:MAX_POINTS]
+    assert downsample(short) == short
+
+
+def test_bad_archives_and_sources_are_one_line_errors(tmp_path):
+    corrupt = tmp_path / "runs.json.gz"
+    corrupt.write_bytes(b"not gzip at all")
+    wrong = tmp_path / "other.json.gz"
+    with gzip.open(wrong, "wt") as f:
+        f.write('{"format": 99}')
+    cases = [
+        (["--archive", str(tmp_path / "missing.json.gz")], "no such file"),
+        (["--archive", str(corrupt)], "not a readable oprl archive"),
+        (["--archive", str(wrong)], "not an oprl archive of format 1"),
+        (["--archive", str(COMMITTED[0]), "--env", "doom"], "holds runs of"),
+        (["--archive", str(COMMITTED[0]), "--tracking-uri", "sqlite:///x.db"], "give one source of runs"),
+    ]
+    for args, message in cases:
+        result = oprl_cli("table", *args, "--out", str(tmp_path / "out"))
+        assert result.returncode == 2, (args, result.stderr)
+        assert message in flat(result.stderr) and "Traceback" not in result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_exporting_an_empty_store_says_so_and_writes_nothing(tmp_path, store):
+    out = tmp_path / "runs.json.gz"
+    result = oprl_cli("export", "--budget", "paper", "--out", str(out), "--tracking-uri", store)
+    assert result.returncode == 2 and "no FINISHED run of delivery at budget 'paper'" in flat(result.stderr)
+    assert not out.exists() and not any(p.name.startswith(".") for p in tmp_path.iterdir() if p.is_file())
