@@ -24,7 +24,8 @@ from oprl_cli.cli_common import (
     open_tracker,
     rich_table,
 )
-from oprl_cli.config import COMPARISONS, ConfigError, parse_set, resolve
+from oprl_cli.config import ConfigError, parse_set, resolve
+from oprl_cli.names import Backend, Comparison, RuleName, SchemeName
 
 try:  # recent Typer vendors its own copy of click
     from typer._click.exceptions import NoArgsIsHelpError, UsageError
@@ -42,23 +43,26 @@ def _parse_weights(text: str) -> tuple[float, ...]:
 @app.command()
 def train(
     env: Annotated[
-        str | None, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id> [default: delivery].")
+        str | None, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id> \\[default: delivery].")
     ] = None,
     main: MainObjective = None,
     scheme: Annotated[
-        str | None, typer.Option(help="Reward scheme: main, fixed, dynamic, oprl [default: main].")
+        SchemeName | None, typer.Option(help="Reward scheme (Sec. VI's baselines or OP-RL) \\[default: main].")
     ] = None,
     weights: Annotated[
         str | None, typer.Option(help="fixed: one weight per objective, main first, e.g. 0.7,0.3.")
     ] = None,
     rule: Annotated[
-        str | None, typer.Option(help="dynamic: eq10 (delivery), eq11 or eq12 (doom; default eq11).")
+        RuleName | None, typer.Option(help="dynamic: eq10 (delivery), eq11 or eq12 (doom) \\[default: the env's].")
     ] = None,
     delta: Annotated[float | None, typer.Option(help="dynamic: the threshold delta of eqs. (10)-(12).")] = None,
     m: Annotated[float | None, typer.Option("--m", help="dynamic eq12: the kill weight M.")] = None,
     gamma: Annotated[float | None, typer.Option(help="Discount factor in (0, 1].")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
-    budget: Annotated[str | None, typer.Option(help="Budget from experiments.toml [default: quick].")] = None,
+    budget: Annotated[
+        str | None,
+        typer.Option(help="Budget from experiments.toml (shipped: quick, medium, paper) \\[default: quick]."),
+    ] = None,
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Override any setting: path=value (repeatable).")
     ] = None,
@@ -67,9 +71,13 @@ def train(
         typer.Option(help="Continue this KILLED (or crashed) run from its newest checkpoint, in the same run."),
     ] = None,
     tracking_uri: TrackingUri = None,
-    experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
+    experiments: Annotated[Path | None, typer.Option(help="Experiments file \\[default: ./experiments.toml].")] = None,
 ) -> None:
-    """Train one tracked run and evaluate its greedy policy (Ctrl-C saves a checkpoint; --resume continues)."""
+    """Train one tracked run and evaluate its greedy policy (Ctrl-C saves a checkpoint; --resume continues).
+
+    Examples: oprl train --env delivery --scheme oprl --budget medium --seed 1 ·
+    oprl train --env doom --scheme dynamic --rule eq11 --delta 10 · oprl train --resume RUN_ID
+    """
     try:
         tracker = None
         if resume is not None:
@@ -184,7 +192,10 @@ def eval_(
     ] = False,
     tracking_uri: TrackingUri = None,
 ) -> None:
-    """Evaluate a run's saved policy greedily and log `eval/` metrics to the same run."""
+    """Evaluate a run's saved policy greedily and log `eval/` metrics to the same run.
+
+    Example: oprl eval RUN_ID --episodes 20 --record
+    """
     if episodes < 1:
         raise fail(f"--episodes {episodes}: must be >= 1")
     from oprl_cli.runner import evaluate_run
@@ -241,24 +252,26 @@ class SweepDisplay:
 @app.command()
 def compare(
     what: Annotated[
-        str,
+        Comparison,
         typer.Argument(help="What to compare: baselines (the paper's grids) or ablation (OP-RL's fixes, issue 16)."),
     ],
     env: Annotated[str, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id>.")] = "delivery",
     main: MainObjective = None,
     seeds: Annotated[
-        int | None, typer.Option(help="Use seeds 0..N-1 [default: the env's seeds in experiments.toml].")
+        int | None, typer.Option(help="Use seeds 0..N-1 \\[default: the env's seeds in experiments.toml].")
     ] = None,
-    budget: Annotated[str, typer.Option(help="Budget from experiments.toml: quick or paper.")] = "quick",
+    budget: Annotated[
+        str, typer.Option(help="Budget from experiments.toml (shipped: quick, medium, paper).")
+    ] = "quick",
     only: Annotated[list[str] | None, typer.Option(help="Run only this grid (repeatable).")] = None,
     workers: Annotated[
-        int | None, typer.Option(help="local backend: parallel child runs [default: usable cores].")
+        int | None, typer.Option(help="local backend: parallel child runs \\[default: usable cores].")
     ] = None,
-    backend: Annotated[str, typer.Option(help="Where children run: local (process pool) or ray.")] = "local",
+    backend: Annotated[Backend, typer.Option(help="Where children run: local (process pool) or ray.")] = "local",
     ray_address: Annotated[
         str | None,
         typer.Option(
-            envvar="RAY_ADDRESS", help="ray: HOST:PORT of a running cluster's head [default: start a local runtime]."
+            envvar="RAY_ADDRESS", help="ray: HOST:PORT of a running cluster's head \\[default: start a local runtime]."
         ),
     ] = None,
     cpus_per_child: Annotated[float, typer.Option(help="ray: CPUs reserved for each child run.")] = 1.0,
@@ -271,18 +284,18 @@ def compare(
         ),
     ] = 64,
     tracking_uri: TrackingUri = None,
-    experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
+    experiments: Annotated[Path | None, typer.Option(help="Experiments file \\[default: ./experiments.toml].")] = None,
 ) -> None:
-    """Run the paper's baseline grid as one tracked sweep of child runs, in parallel."""
+    """Run the paper's baseline grid (or OP-RL's ablation) as one tracked sweep of child runs, in parallel.
+
+    Examples: oprl compare baselines --env delivery --budget paper --workers 2 ·
+    oprl compare ablation --budget medium --only before-fixes --only all-fixes
+    """
     from rich.live import Live
 
     from oprl_cli.config import expand
-    from oprl_cli.sweep import BACKENDS, Child, LocalBackend, RayBackend, run_sweep
+    from oprl_cli.sweep import Child, LocalBackend, RayBackend, run_sweep
 
-    if what not in COMPARISONS:
-        raise fail(f"unknown comparison {what!r}; allowed: {', '.join(COMPARISONS)}")
-    if backend not in BACKENDS:
-        raise fail(f"unknown --backend {backend!r}; allowed: {', '.join(BACKENDS)}")
     if workers is not None and workers < 1:
         raise fail(f"--workers {workers}: must be >= 1")
     if population < 1:
@@ -348,7 +361,10 @@ def bench(
     out: Annotated[Path, typer.Option(help="Folder for bench.json and README.md.")] = Path("results/bench"),
     tracking_uri: TrackingUri = None,
 ) -> None:
-    """Measure throughput, scaling and overhead (median of repeats, each against its limit); log them to MLflow."""
+    """Measure throughput, scaling and overhead (median of repeats, each against its limit); log them to MLflow.
+
+    Example: oprl bench --quick --only population
+    """
     from oprl_cli.bench import SECTIONS, Sizes, metric_key, run, write
 
     sections = list(dict.fromkeys(only or SECTIONS))
@@ -389,7 +405,8 @@ def main() -> None:
         app(["--help"], standalone_mode=False)
         sys.exit(0)
     except UsageError as exc:
-        err.print(f"error: {exc.format_message()}", markup=False, highlight=False, soft_wrap=True)
+        message = exc.format_message().replace("Value error, ", "")  # Typer's wording for a Literal choice
+        err.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(2)
     except typer.Abort:
         sys.exit(130)

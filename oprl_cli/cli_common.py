@@ -27,7 +27,7 @@ MainObjective = Annotated[
     str | None,
     typer.Option(
         "--main",
-        help="mo:<id> envs: the main objective, by name or index [default: 0]; the others are auxiliaries.",
+        help="mo:<id> envs: the main objective, by name or index \\[default: 0]; the others are auxiliaries.",
     ),
 ]
 TrackingUri = Annotated[
@@ -35,7 +35,7 @@ TrackingUri = Annotated[
     typer.Option(
         "--tracking-uri",
         envvar="MLFLOW_TRACKING_URI",
-        help="MLflow tracking URI [default: sqlite store under ./mlruns/].",
+        help="MLflow tracking URI \\[default: sqlite store under ./mlruns/].",
     ),
 ]
 

@@ -9,6 +9,7 @@ import typer
 
 from oprl_cli.cli_common import MainObjective, TrackingUri, app, console, fail, main_override, open_tracker, rich_table
 from oprl_cli.config import ConfigError
+from oprl_cli.names import TableFormat
 
 
 @app.command()
@@ -20,7 +21,10 @@ def runs(
     ] = None,
     tracking_uri: TrackingUri = None,
 ) -> None:
-    """List finished runs with their greedy evaluation, read from MLflow (never trains)."""
+    """List finished runs with their greedy evaluation, read from MLflow (never trains).
+
+    Example: oprl runs --env delivery --budget paper --out results/delivery/paper_runs.md
+    """
     from oprl_cli.collect import runs_frame, summary_frame
     from oprl_cli.config import ENV_CHOICES, known_env
     from oprl_cli.registry import probe
@@ -55,24 +59,28 @@ def table(
     env: Annotated[
         str | None,
         typer.Option(
-            help="Environment: delivery, doom, all, or mo:<gymnasium id> [default: delivery, or the archive's]."
+            help="Environment: delivery, doom, all, or mo:<gymnasium id> \\[default: delivery, or the archive's]."
         ),
     ] = None,
     main: MainObjective = None,
-    format: Annotated[str, typer.Option("--format", help="Table files: markdown, csv or latex.")] = "markdown",
+    format: Annotated[TableFormat, typer.Option("--format", help="Table files.")] = "markdown",
     out: Annotated[Path, typer.Option(help="Results folder; tables go to <out>/<env>/.")] = Path("results"),
     budget: Annotated[
-        str | None, typer.Option(help="Budget of the runs [default: that of the newest sweep, or the archive's].")
+        str | None, typer.Option(help="Budget of the runs \\[default: that of the newest sweep, or the archive's].")
     ] = None,
     tracking_uri: TrackingUri = None,
     archive: Annotated[
         Path | None, typer.Option(help="Read the runs from this `oprl export` file instead of a tracking store.")
     ] = None,
-    experiments: Annotated[Path | None, typer.Option(help="Experiments file [default: ./experiments.toml].")] = None,
+    experiments: Annotated[Path | None, typer.Option(help="Experiments file \\[default: ./experiments.toml].")] = None,
 ) -> None:
-    """Regenerate the paper's tables and figures from tracked runs or an exported archive (never trains)."""
+    """Regenerate the paper's tables and figures from tracked runs or an exported archive (never trains).
+
+    Examples: oprl table --env delivery --budget paper ·
+    oprl table --archive results/reference-quick/delivery/runs.json.gz --out results/reference-quick
+    """
     from oprl_cli.archive import Archive
-    from oprl_cli.tables import BUILDERS, FORMATS, builder, folder, latest_sweep, write
+    from oprl_cli.tables import BUILDERS, builder, folder, latest_sweep, write
 
     if archive is not None and tracking_uri is not None:
         raise fail("--archive and --tracking-uri: give one source of runs, not both")
@@ -95,8 +103,6 @@ def table(
     for name in envs:
         if builder(name) is None:
             raise fail(f"unknown env {name!r} for tables; allowed: {', '.join(BUILDERS)}, all, mo:<gymnasium id>")
-    if format not in FORMATS:
-        raise fail(f"--format {format!r}: allowed: {', '.join(FORMATS)}")
     try:
         from oprl_cli.config import check_experiments
 
@@ -127,7 +133,7 @@ def export(
     env: Annotated[str, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id>.")] = "delivery",
     budget: Annotated[str, typer.Option(help="Budget of the runs to export.")] = "quick",
     out: Annotated[
-        Path | None, typer.Option(help="Archive file [default: results/<env>/runs-<budget>.json.gz].")
+        Path | None, typer.Option(help="Archive file \\[default: results/<env>/runs-<budget>.json.gz].")
     ] = None,
     tracking_uri: TrackingUri = None,
 ) -> None:

@@ -13,6 +13,7 @@ import difflib
 import hashlib
 import itertools
 import json
+import math
 import os
 import tomllib
 import typing
@@ -24,6 +25,7 @@ import tomli_w
 
 from envs.doom.scenario import Scenario
 from envs.mo import is_mo
+from oprl_cli.names import COMPARISONS, DYNAMIC_RULES, SCHEME_NAMES
 
 
 class ConfigError(ValueError):
@@ -58,9 +60,7 @@ def known_env(env: str) -> bool:
     return env in ENV_NAMES or is_mo(env)
 
 
-SCHEME_NAMES = ("main", "fixed", "dynamic", "oprl")
 LEARNER_NAMES = ("dqn", "a2c")
-DYNAMIC_RULES = ("eq10", "eq11", "eq12")
 CNNS = ("small", "nature")
 
 
@@ -518,6 +518,8 @@ def _coerce(value: Any, hint: Any, path: str, source: str) -> Any:
             raise ConfigError(f"{source}{path}: expected a list, got {value!r}")
         return tuple(_coerce(v, item, f"{path}[{i}]", source) for i, v in enumerate(value))
     if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
+        if not math.isfinite(value):  # TOML's inf/nan, or `--delta 1e400` (a float overflowing to inf)
+            raise ConfigError(f"{source}{path}: must be a finite number, got {value!r}")
         return float(value)
     if hint is int and isinstance(value, int) and not isinstance(value, bool):
         return value
@@ -628,8 +630,6 @@ class EnvExperiments:
 
 _ENV_KEYS = ("seeds", "defaults", "budgets", "grids")
 _GRID_KEYS = ("scheme", "set", "sweep", "comparison")
-COMPARISONS = ("baselines", "ablation")
-"""`oprl compare <what>`: the paper's baselines (Sec. VI), or the ablation of OP-RL's fixes (issue 16)."""
 
 
 def _flat_layer(table: Any, where: str) -> dict[str, Any]:

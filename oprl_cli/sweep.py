@@ -485,9 +485,6 @@ def _drain_ray(events: Any, on_event: Callable[[Event], None]) -> None:
             on_event(event)
 
 
-BACKENDS = ("local", "ray")
-
-
 def finished_hashes(tracker: Tracker, env: str) -> dict[str, str]:
     """config_hash -> run id of every FINISHED run of the env's experiment."""
     return {h: run_id for h, (what, run_id) in child_states(tracker, env).items() if what == "finished"}

@@ -41,6 +41,26 @@ def test_help_lists_commands():
     assert result.exit_code == 0 and "train" in text and "eval" in text
 
 
+@pytest.mark.parametrize(
+    ("command", "shown"),
+    [
+        (
+            ["train"],
+            ["<main|fixed|dynamic|oprl>", "<eq10|eq11|eq12>", "[default: main]", "[default: quick]", "Examples:"],
+        ),
+        (["compare"], ["<baselines|ablation>", "<local|ray>", "[default: 64]", "[default: delivery]", "Examples:"]),
+        (["table"], ["<markdown|csv|latex>", "[default: markdown]", "--archive", "Examples:"]),
+        (["export"], ["[default: quick]", "Example:"]),
+    ],
+)
+def test_help_lists_choices_defaults_and_an_example(command, shown):
+    result = CliRunner().invoke(app, [*command, "--help"], env={"COLUMNS": "200"})
+    text = " ".join(ANSI.sub("", result.output).replace("│", " ").split())
+    assert result.exit_code == 0
+    for needle in shown:
+        assert needle in text, (needle, text)
+
+
 def test_train_oprl_records_everything_in_mlflow(store):
     result = CliRunner().invoke(app, train_args(store, "--scheme", "oprl", "--seed", "1"))
     assert result.exit_code == 0, result.output
@@ -98,7 +118,10 @@ def test_eval_reloads_the_policy_and_logs_to_the_same_run(store):
     ("args", "needle"),
     [
         (["--env", "mars"], "unknown env 'mars'; allowed: delivery"),
-        (["--scheme", "magic"], "unknown scheme 'magic'; allowed: main, fixed, dynamic, oprl"),
+        (
+            ["--scheme", "magic"],
+            "Invalid value for '--scheme': 'magic' is not one of 'main', 'fixed', 'dynamic', 'oprl'",
+        ),
         (["--scheme", "fixed", "--weights", "0.2,0.3,0.5"], "got 3 weights"),
         (["--scheme", "fixed", "--weights", "0.2,abc"], "--weights '0.2,abc': expected comma-separated numbers"),
         (["--set", "total_steps"], "expected path=value"),
@@ -109,7 +132,14 @@ def test_eval_reloads_the_policy_and_logs_to_the_same_run(store):
         (["--gamma", "abc"], "Invalid value for '--gamma'"),
         (["--budget", "huge"], "unknown budget 'huge'"),
         (["--env", "doom", "--scheme", "dynamic", "--rule", "eq10"], "eq10 reads the feature(s) battery"),
-        (["--env", "doom", "--scheme", "dynamic", "--rule", "eq13"], "unknown rule 'eq13'; allowed: eq10, eq11, eq12"),
+        (["--env", "doom", "--scheme", "dynamic", "--rule", "eq13"], "'eq13' is not one of 'eq10', 'eq11', 'eq12'"),
+        (
+            ["--scheme", "dynamic", "--rule", "eq10", "--delta", "1e400"],
+            "scheme.delta: must be a finite number, got inf",
+        ),
+        (["--gamma", "inf"], "gamma: must be a finite number, got inf"),
+        (["--set", "gamma=nan"], "gamma: must be a finite number, got nan"),
+        (["--scheme", "fixed", "--weights", "0.5,inf"], "scheme.weights[1]: must be a finite number, got inf"),
         (["--env", "doom", "--set", "learner=dqn"], "dqn needs a flat vector observation"),
         (["--env", "doom", "--set", "doom.scenario.max_ammo=0"], "max_ammo must be >= 1, got 0"),
         (["--env", "doom", "--set", "doom.scenario.acid_dmg=1"], "did you mean 'doom.scenario.acid_damage'"),
@@ -130,13 +160,14 @@ def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, args, need
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        (["compare", "everything"], "unknown comparison 'everything'; allowed: baselines"),
+        (["compare", "everything"], "'everything' is not one of 'baselines', 'ablation'"),
+        (["compare", "baselines", "--backend", "slurm"], "'slurm' is not one of 'local', 'ray'"),
         (["compare", "baselines", "--workers", "0"], "--workers 0: must be >= 1"),
         (["compare", "baselines", "--only", "nope"], "--only 'nope': unknown grid for env 'delivery'"),
         (["compare", "baselines", "--seeds", "0"], "--seeds 0: must be >= 1"),
         (["compare", "baselines", "--budget", "huge"], "unknown budget 'huge'"),
         (["table", "--env", "mars"], "unknown env 'mars' for tables"),
-        (["table", "--format", "docx"], "--format 'docx': allowed: markdown, csv, latex"),
+        (["table", "--format", "docx"], "'docx' is not one of 'markdown', 'csv', 'latex'"),
     ],
 )
 def test_sweep_and_table_bad_input_is_one_line(tmp_path, args, needle):

@@ -18,9 +18,9 @@ from envs.mo import is_mo
 from oprl_cli.tables.delivery import delivery_tables
 from oprl_cli.tables.doom import doom_tables
 from oprl_cli.tables.mo import mo_tables
-from oprl_cli.tables.report import FORMATS, TableSet, latest_sweep, render, write
+from oprl_cli.tables.report import TableSet, latest_sweep, render, write
 
-__all__ = ["BUILDERS", "FORMATS", "TableSet", "builder", "delivery_tables", "folder", "latest_sweep", "render", "write"]
+__all__ = ["BUILDERS", "TableSet", "builder", "delivery_tables", "folder", "latest_sweep", "render", "write"]
 
 BUILDERS = {"delivery": delivery_tables, "doom": doom_tables}
 

@@ -13,8 +13,6 @@ from oprl_cli.collect import MISSING, Collected
 from oprl_cli.runner import experiment_name
 from oprl_cli.tracking import Tracker
 
-FORMATS = ("markdown", "csv", "latex")
-
 
 def render(frame: pd.DataFrame, fmt: str) -> str:
     if fmt == "markdown":
