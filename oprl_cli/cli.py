@@ -4,8 +4,11 @@ and calls library code."""
 
 from __future__ import annotations
 
+import contextlib
 import shlex
 import sys
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -116,23 +119,7 @@ def train(
     from oprl_cli.trainer import Diverged, Interrupted
 
     command = shlex.join(["oprl", *sys.argv[1:]])
-    columns = (
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("env steps  episodes {task.fields[episodes]}  {task.fields[main_name]} {task.fields[main]:.2f}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-    )
-    with Progress(*columns, console=console, transient=False) as bar:
-        task = bar.add_task(cfg.run_name, total=cfg.total_steps, episodes=0, main=0.0, main_name="main")
-
-        def progress(p: dict[str, Any]) -> None:
-            bar.update(task, completed=p["env_steps"], episodes=p["episodes"], main=p["main"], main_name=p["main_name"])
-
-        def notify(message: str) -> None:
-            bar.console.print(message, markup=False, soft_wrap=True)
-
+    with _train_progress(cfg.run_name, cfg.total_steps) as (progress, notify):
         try:
             outcome = execute(cfg, tracker, command, progress=progress, resume_run_id=resume, notify=notify)
         except Interrupted as exc:
@@ -151,6 +138,57 @@ def train(
         except ConfigError as exc:
             raise fail(str(exc)) from None
     _summary(cfg, outcome, tracker.uri)
+
+
+@contextlib.contextmanager
+def _train_progress(name: str, total: int) -> Iterator[tuple[Callable[[dict[str, Any]], None], Callable[[str], None]]]:
+    """(progress, notify) for one run: a live bar on a terminal; otherwise (CI logs, nohup, a pipe) one
+    plain line per tenth of the budget, with env steps/s and the main objective."""
+    if not console.is_terminal:
+        lines = _ProgressLines(name, total)
+        yield lines.update, lambda message: console.print(message, markup=False, soft_wrap=True)
+        return
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("env steps  episodes {task.fields[episodes]}  {task.fields[main_name]} {task.fields[main]:.2f}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=console, transient=False) as bar:
+        task = bar.add_task(name, total=total, episodes=0, main=0.0, main_name="main")
+
+        def progress(p: dict[str, Any]) -> None:
+            bar.update(task, completed=p["env_steps"], episodes=p["episodes"], main=p["main"], main_name=p["main_name"])
+
+        yield progress, lambda message: bar.console.print(message, markup=False, soft_wrap=True)
+
+
+class _ProgressLines:
+    """One line each time a run passes another `1 / parts` of its budget (a resumed run starts where it was)."""
+
+    def __init__(self, name: str, total: int, parts: int = 10):
+        self.name, self.total, self.parts = name, total, parts
+        self.start: tuple[float, int] | None = None
+        self.printed = 0
+
+    def update(self, p: dict[str, Any]) -> None:
+        steps, now = p["env_steps"], time.monotonic()
+        if self.start is None:
+            self.start, self.printed = (now, steps), steps * self.parts // self.total
+        part = steps * self.parts // self.total
+        if part <= self.printed:
+            return
+        self.printed = part
+        elapsed = now - self.start[0]
+        rate = (steps - self.start[1]) / elapsed if elapsed > 0 else float("nan")
+        console.print(
+            f"{self.name}: {steps:,}/{self.total:,} env steps ({100 * steps // self.total}%), {rate:,.0f} env steps/s, "
+            f"{p['episodes']:,} episodes, {p['main_name']} {p['main']:.2f} (last 20 episodes), {elapsed:.0f} s",
+            markup=False,
+            soft_wrap=True,
+        )
 
 
 def _summary(cfg, outcome, uri: str) -> None:

@@ -65,6 +65,10 @@ def test_train_oprl_records_everything_in_mlflow(store):
     result = CliRunner().invoke(app, train_args(store, "--scheme", "oprl", "--seed", "1"))
     assert result.exit_code == 0, result.output
     assert f"mlflow ui --backend-store-uri {store}" in result.output
+    # not a terminal: plain progress lines (at most one per tenth of the budget), the last at 100%
+    lines = [line for line in result.output.splitlines() if line.startswith("delivery__oprl__M20-K10__s1: ")]
+    assert 1 <= len(lines) <= 10 and "2,500/2,500 env steps (100%)" in lines[-1], result.output
+    assert all("env steps/s" in line and "deliveries" in line for line in lines)
     client, found = runs(store)
     assert len(found) == 1
     run = found[0]
