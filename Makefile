@@ -14,7 +14,7 @@ LOCK := requirements.lock
 #   make test TORCH_SOURCE='--extra-index-url <PyTorch CPU index>'
 TORCH_SOURCE ?= $(if $(wildcard /opt/wheels),--find-links /opt/wheels)
 
-.PHONY: run test lint lock fresh-clone-check clean
+.PHONY: run test lint lock fresh-clone-check browser-check clean
 
 # A new venv each time the lock changes (--clear: nothing left over from an earlier set), then exactly
 # the locked set with its hashes and no resolution (--no-deps), then oprl itself, built with the
@@ -44,11 +44,26 @@ lock: $(STAMP)
 		$(TORCH_SOURCE) --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
 		--generate-hashes --custom-compile-command 'make lock' --quiet $(LOCK_FLAGS) -o $(LOCK)
 
+# The check a person would do in a browser: `mlflow ui` on the store `make run` made, the printed link
+# opened in headless Chromium (Debian's `chromium`), the page read; screenshot in results/browser/.
+browser-check: $(STAMP)
+	$(BIN)/python -m oprl_cli.ui_check --store mlruns --env delivery --screenshot results/browser/runs-view.png
+
 fresh-clone-check:
 	@dir=$$(mktemp -d /tmp/oprl-fresh.XXXXXX) && git clone -q . $$dir/oprl && cd $$dir/oprl && \
 		start=$$(date +%s) && $(MAKE) test; rc=$$?; \
-		echo "fresh-clone-check: make test in a fresh clone of $$(git rev-parse --short HEAD) exited $$rc after $$(( $$(date +%s) - start )) s"; \
-		if [ $$rc -eq 0 ]; then rm -rf $$dir; else echo "fresh-clone-check: kept $$dir/oprl"; fi; exit $$rc
+		echo "# The check a person would do in a browser: `mlflow ui` on the store `make run` made, the printed link
+# opened in headless Chromium (Debian's `chromium`), the page read; screenshot in results/browser/.
+browser-check: $(STAMP)
+	$(BIN)/python -m oprl_cli.ui_check --store mlruns --env delivery --screenshot results/browser/runs-view.png
+
+fresh-clone-check: make test in a fresh clone of $$(git rev-parse --short HEAD) exited $$rc after $$(( $$(date +%s) - start )) s"; \
+		if [ $$rc -eq 0 ]; then rm -rf $$dir; else echo "# The check a person would do in a browser: `mlflow ui` on the store `make run` made, the printed link
+# opened in headless Chromium (Debian's `chromium`), the page read; screenshot in results/browser/.
+browser-check: $(STAMP)
+	$(BIN)/python -m oprl_cli.ui_check --store mlruns --env delivery --screenshot results/browser/runs-view.png
+
+fresh-clone-check: kept $$dir/oprl"; fi; exit $$rc
 
 clean:
 	rm -rf $(VENV) mlruns

@@ -57,6 +57,7 @@ def _record(tracker: Tracker, run: Any) -> dict[str, Any]:
             artifacts[name] = base64.b64encode(tracker.download_bytes(rid, name)).decode()
     return {
         "run_id": rid,
+        "experiment_id": run.info.experiment_id,
         "run_name": run.info.run_name,
         "status": run.info.status,
         "start_time": run.info.start_time,
@@ -111,6 +112,11 @@ class Archive:
         self.uri = f"archive:{path}"
         self.exported_from, self.exported = body["exported from"], body["exported"]
         self.records = {r["run_id"]: r for r in body["runs"]}
+
+    def find_experiment(self, name: str) -> str | None:
+        """The experiment id the runs had in the store they were exported from."""
+        ids = {r["experiment_id"] for r in self.records.values()}
+        return ids.pop() if name == experiment_name(self.env) and len(ids) == 1 else None
 
     def search_runs(self, experiment: str, filter_string: str = "") -> list[Any]:
         if filter_string:

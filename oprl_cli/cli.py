@@ -25,6 +25,7 @@ from oprl_cli.cli_common import (
     fail,
     main_override,
     open_tracker,
+    print_browse,
     rich_table,
 )
 from oprl_cli.config import ConfigError, parse_set, resolve
@@ -137,7 +138,8 @@ def train(
             raise fail(f"{exc}; the run is marked FAILED, its last good checkpoint kept", 1) from None
         except ConfigError as exc:
             raise fail(str(exc)) from None
-    _summary(cfg, outcome, tracker.uri)
+    _summary(cfg, outcome)
+    print_browse(tracker, [cfg.env])
 
 
 @contextlib.contextmanager
@@ -191,9 +193,8 @@ class _ProgressLines:
         )
 
 
-def _summary(cfg, outcome, uri: str) -> None:
+def _summary(cfg, outcome) -> None:
     from oprl_cli.registry import make_env
-    from oprl_cli.tracking import ui_command
 
     table = Table(title=f"{outcome.run_name}  (run {outcome.run_id})", show_header=True)
     table.add_column("greedy evaluation")
@@ -215,9 +216,9 @@ def _summary(cfg, outcome, uri: str) -> None:
         # what the scheme weighted along the greedy episode, at the steps that earned a reward
         earned = trace[[c for c in trace.columns if c.startswith("r_")]].sum(axis=1) > 0
         shown = trace.loc[earned].drop(columns=["episode"]).round(2)
-        console.print(f"weights at the {len(shown)} rewarded steps of the greedy episode (first 20):")
-        console.print(shown.head(20).to_string(index=False), markup=False, soft_wrap=True)
-    console.print(f"browse the runs:  {ui_command(uri)}", markup=False, soft_wrap=True)
+        if len(shown):
+            console.print(f"weights at the {len(shown)} rewarded steps of the greedy episode (first 20):")
+            console.print(shown.head(20).to_string(index=False), markup=False, soft_wrap=True)
 
 
 @app.command("eval")
@@ -382,9 +383,7 @@ def compare(
     )
     for r in result.failed:
         err.print(f"failed: {r.run_name}: {r.error}", markup=False, highlight=False, soft_wrap=True)
-    from oprl_cli.tracking import ui_command
-
-    console.print(f"browse the runs:  {ui_command(tracker.uri)}", markup=False, soft_wrap=True)
+    print_browse(tracker, [env])
     if result.failed or counts["KILLED"]:
         raise typer.Exit(1)
 

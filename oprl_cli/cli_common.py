@@ -85,3 +85,17 @@ def rich_table(title: str, frame) -> Table:
     for row in frame.itertuples(index=False):
         table.add_row(*(str(v) for v in row))
     return table
+
+
+def print_browse(tracker: Any, envs: list[str]) -> None:
+    """The command that serves the store and, per env, the link that opens its runs in MLflow's
+    model-training view (MLflow 3 otherwise opens an experiment on its GenAI pages)."""
+    from oprl_cli.runner import experiment_name
+    from oprl_cli.tracking import runs_view, ui_command
+
+    console.print(f"browse the runs:  {ui_command(tracker.uri)}", markup=False, soft_wrap=True)
+    for env in envs:
+        experiment_id = tracker.find_experiment(experiment_name(env))
+        if experiment_id is not None:
+            link = runs_view(tracker.uri, experiment_id, tracker.has_view(experiment_id))
+            console.print(f"  then open ({env}): {link}", markup=False, soft_wrap=True)

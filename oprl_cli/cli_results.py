@@ -7,7 +7,17 @@ from typing import Annotated
 
 import typer
 
-from oprl_cli.cli_common import MainObjective, TrackingUri, app, console, fail, main_override, open_tracker, rich_table
+from oprl_cli.cli_common import (
+    MainObjective,
+    TrackingUri,
+    app,
+    console,
+    fail,
+    main_override,
+    open_tracker,
+    print_browse,
+    rich_table,
+)
 from oprl_cli.config import ConfigError
 from oprl_cli.names import TableFormat
 
@@ -123,9 +133,7 @@ def table(
     except ConfigError as exc:
         raise fail(str(exc)) from None
     if source is None:
-        from oprl_cli.tracking import ui_command
-
-        console.print(f"browse the runs:  {ui_command(tracker.uri)}", markup=False, soft_wrap=True)
+        print_browse(tracker, envs)
 
 
 @app.command()

@@ -19,7 +19,7 @@ from typing import Any
 from oprl_cli import checkpoint
 from oprl_cli.balance import has_network
 from oprl_cli.config import CheckpointConfig, ConfigError, RunConfig, from_toml
-from oprl_cli.registry import make_env
+from oprl_cli.registry import make_env, probe
 from oprl_cli.tracking import PARENT_TAG, PROCESS_DIED, RunHandle, Tracker
 from oprl_cli.trainer import (
     EvalResult,
@@ -35,6 +35,26 @@ from oprl_cli.trainer import (
 
 def experiment_name(env: str) -> str:
     return f"oprl-{env}"
+
+
+_NOTES = {
+    "delivery": "the 5x5 charging & delivery grid world, DQN (Sec. VI-B). `oprl table --env delivery` reads "
+    "these runs for Tables I-II, the baselines table and Figs. 6-7.",
+    "doom": "ViZDoom defend-the-line with acid, medkits and clips, A2C (Sec. VI-C). `oprl table --env doom` "
+    "reads these runs for Table III, the baselines table and Figs. 8-10.",
+}
+
+
+def experiment_note(env: str) -> str:
+    """The description MLflow's UI shows on the experiment page of `env`'s runs."""
+    what = _NOTES.get(
+        env, f"the MO-Gymnasium env {env.removeprefix('mo:')}, DQN. `oprl table --env {env}` reads these runs."
+    )
+    return (
+        "OP-RL (Orientation-Preserving Rewards' Balancing in Reinforcement Learning): runs of " + what + " A sweep "
+        "(`oprl compare`) is one run with its children nested under it; each child's params are its full config, "
+        "its metrics the training curves (rollout/, train/, balancer/) and the greedy evaluation (eval/)."
+    )
 
 
 @dataclass
@@ -269,8 +289,15 @@ def _open_run(
             **process_identity(),
         }
         handle = tracker.start_run(
-            experiment_name(cfg.env), cfg.run_name, tags, cfg.flat(), parent_run_id, flush_every=None
+            experiment_name(cfg.env),
+            cfg.run_name,
+            tags,
+            cfg.flat(),
+            parent_run_id,
+            flush_every=None,
+            note=experiment_note(cfg.env),
         )
+        tracker.share_view(experiment_name(cfg.env), list(probe(cfg.env).objective_names), [], replace=False)
         directory = tracker.checkpoint_dir(handle.run_id)
         handle.set_tags({"checkpoint_dir": str(directory)})
         try:

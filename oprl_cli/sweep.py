@@ -27,7 +27,8 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from oprl_cli.config import ConfigError, RunConfig, from_toml
-from oprl_cli.runner import PopulationRun, execute_population, experiment_name, resumable
+from oprl_cli.registry import probe
+from oprl_cli.runner import PopulationRun, execute_population, experiment_name, experiment_note, resumable
 from oprl_cli.tracking import Tracker, is_remote
 from oprl_cli.trainer import population_key
 
@@ -559,7 +560,10 @@ def run_sweep(
             "grids": sorted({c.grid for c in children}),
             **backend.info,
         },
+        note=experiment_note(env),
     )
+    sweeps = [r.info.run_id for r in tracker.search_runs(experiment_name(env)) if r.data.tags.get("sweep")]
+    tracker.share_view(experiment_name(env), list(probe(env).objective_names), sweeps)
     results: list[ChildResult] = []
     members: list[tuple[RunConfig, dict[str, Any]]] = []
     for child in children:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import fcntl
 import io
+import json
 import logging
 import math
 import os
@@ -21,7 +22,7 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlparse
+from urllib.parse import quote, urlparse
 
 import torch
 
@@ -43,6 +44,11 @@ logging.getLogger("alembic").setLevel(logging.WARNING)
 PARENT_TAG = MLFLOW_PARENT_RUN_ID
 PROCESS_DIED = "oprl.process_died"
 """Tag of a run ended by someone else because its process was gone: a sweep rerun resumes it."""
+
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
+"""MLflow 3's UI opens an experiment with this tag in its model-training view, not its GenAI one."""
+NOTE = "mlflow.note.content"
+"""The experiment's description in MLflow's UI."""
 
 TRACKING_ERRORS = (MlflowException,)
 """What a failing store or server raises (the CLI turns these into one line)."""
@@ -114,6 +120,28 @@ def ui_command(uri: str) -> str:
     return f"mlflow ui --backend-store-uri {uri}" if _local_store_dir(uri) else f"open {uri} in a browser"
 
 
+UI_ADDRESS = "http://127.0.0.1:5000"
+"""Where `mlflow ui` serves by default."""
+VIEW_KEY = "oprl"
+"""The runs view oprl stores on each experiment (MLflow's shared view state, experiment tag
+`mlflow.sharedViewState.<key>`): the link opens it with the greedy evaluation as columns."""
+
+
+def runs_view(uri: str, experiment_id: str, shared: bool = True) -> str:
+    """The link that opens the runs table of one experiment in MLflow's model-training view (with
+    `shared`, in the view `Tracker.share_view` stored: only where the experiment has it)."""
+    base = UI_ADDRESS if _local_store_dir(uri) else uri.rstrip("/")
+    view = f"&viewStateShareKey={VIEW_KEY}" if shared else ""
+    return f"{base}/#/experiments/{experiment_id}/runs?workflowType=machine_learning{view}"
+
+
+def compare_view(uri: str, experiment_id: str, run_ids: list[str]) -> str:
+    """The link to MLflow's side-by-side comparison of `run_ids` (its compare-runs page)."""
+    base = UI_ADDRESS if _local_store_dir(uri) else uri.rstrip("/")
+    runs = quote(json.dumps(run_ids, separators=(",", ":")))
+    return f"{base}/#/compare-runs?runs={runs}&experiments={quote(json.dumps([experiment_id]))}"
+
+
 def git_commit() -> str:
     try:
         out = subprocess.run(
@@ -147,17 +175,50 @@ class Tracker:
             self.client = MlflowClient(tracking_uri=self.uri)
             self.client.search_experiments(max_results=1)
 
-    def experiment_id(self, name: str) -> str:
-        """Get or create the experiment (one per env)."""
+    def experiment_id(self, name: str, note: str | None = None) -> str:
+        """Get or create the experiment (one per env), tagged as model training and described by `note`
+        (an experiment made before these tags gets them now)."""
+        tags = {**EXPERIMENT_KIND, **({NOTE: note} if note else {})}
         exp = self.client.get_experiment_by_name(name)
-        if exp is not None:
-            return exp.experiment_id
-        store = _local_store_dir(self.uri)
-        location = (store / "artifacts" / name).as_uri() if store else None
-        try:
-            return self.client.create_experiment(name, artifact_location=location)
-        except MlflowException:  # created concurrently by another process
-            return self.client.get_experiment_by_name(name).experiment_id
+        if exp is None:
+            store = _local_store_dir(self.uri)
+            location = (store / "artifacts" / name).as_uri() if store else None
+            try:
+                return self.client.create_experiment(name, artifact_location=location, tags=tags)
+            except MlflowException:  # created concurrently by another process
+                exp = self.client.get_experiment_by_name(name)
+        for key, value in tags.items():
+            if exp.tags.get(key) != value:
+                self.client.set_experiment_tag(exp.experiment_id, key, value)
+        return exp.experiment_id
+
+    def share_view(self, experiment: str, objectives: list[str], expanded: list[str], replace: bool = True) -> None:
+        """Store the runs view the printed link opens: run name, the greedy evaluation of each objective,
+        scheme, setting, seed, gamma as columns, ranked by the main objective's (MLflow then lists the
+        children of a sweep beside it rather than folded under it), the runs in `expanded` unfolded.
+        With `replace=False`, only when the experiment has none yet."""
+        experiment_id = self.experiment_id(experiment)
+        if not replace and self.has_view(experiment_id):
+            return
+        columns = ["attributes.`Run Name`", *(f"metrics.`eval/{o}`" for o in objectives)]
+        columns += ["tags.`scheme`", "tags.`setting`", "tags.`seed`", "params.`gamma`", "tags.`budget`"]
+        state = {
+            "selectedColumns": columns,
+            "runsExpanded": {run_id: True for run_id in expanded},
+            "orderByKey": f"metrics.`eval/{objectives[0]}`",
+            "orderByAsc": False,
+            "lifecycleFilter": "Active",
+            "startTime": "ALL",
+        }
+        self.client.set_experiment_tag(experiment_id, f"mlflow.sharedViewState.{VIEW_KEY}", json.dumps(state))
+
+    def has_view(self, experiment_id: str) -> bool:
+        return f"mlflow.sharedViewState.{VIEW_KEY}" in self.client.get_experiment(experiment_id).tags
+
+    def find_experiment(self, name: str) -> str | None:
+        """The id of an existing experiment, or None (creates nothing)."""
+        exp = self.client.get_experiment_by_name(name)
+        return exp.experiment_id if exp is not None else None
 
     def start_run(
         self,
@@ -167,11 +228,12 @@ class Tracker:
         params: dict[str, Any],
         parent_run_id: str | None = None,
         flush_every: float | None = 5.0,
+        note: str | None = None,
     ) -> RunHandle:
         all_tags = {MLFLOW_RUN_NAME: run_name, "git_commit": git_commit(), "oprl_version": __version__, **tags}
         if parent_run_id:
             all_tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
-        run = self.client.create_run(self.experiment_id(experiment), tags=all_tags, run_name=run_name)
+        run = self.client.create_run(self.experiment_id(experiment, note), tags=all_tags, run_name=run_name)
         handle = RunHandle(self.client, run.info.run_id, flush_every)
         items = [Param(k, str(v)[:6000]) for k, v in params.items()]
         for i in range(0, len(items), _MAX_PARAMS_PER_BATCH):

@@ -65,6 +65,15 @@ def test_train_oprl_records_everything_in_mlflow(store):
     result = CliRunner().invoke(app, train_args(store, "--scheme", "oprl", "--seed", "1"))
     assert result.exit_code == 0, result.output
     assert f"mlflow ui --backend-store-uri {store}" in result.output
+    client = MlflowClient(store)
+    exp = client.get_experiment_by_name("oprl-delivery")
+    link = f"http://127.0.0.1:5000/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning"
+    assert link in " ".join(result.output.split())  # the runs view, not MLflow 3's GenAI pages
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
+    assert (
+        "charging & delivery" in exp.tags["mlflow.note.content"]
+        and "oprl table --env delivery" in exp.tags["mlflow.note.content"]
+    )
     # not a terminal: plain progress lines (at most one per tenth of the budget), the last at 100%
     lines = [line for line in result.output.splitlines() if line.startswith("delivery__oprl__M20-K10__s1: ")]
     assert 1 <= len(lines) <= 10 and "2,500/2,500 env steps (100%)" in lines[-1], result.output

@@ -61,6 +61,13 @@ def test_tables_structure_paper_columns_and_provenance(swept):
     assert pd.read_csv(tmp / "results" / "delivery" / "table1.csv")["setting"].iloc[0] == "eq. (10), δ = 5"
     readme = (tmp / "results" / "delivery" / "README.md").read_text()
     assert "## Provenance" in readme and "latest sweep run" in readme and "git commits of the runs" in readme
+    # each row's runs as a link to MLflow's compare view, e.g. the OP-RL row's single run
+    (oprl_run,) = [
+        r.info.run_id for r in Tracker(store).search_runs("oprl-delivery") if r.data.tags.get("scheme") == "oprl"
+    ]
+    assert "## The runs behind each row" in readme and f"mlflow ui --backend-store-uri {store}" in readme
+    link = f"- oprl / M12-K6 (1 runs): [compare](http://127.0.0.1:5000/#/compare-runs?runs=%5B%22{oprl_run}%22%5D"
+    assert link in readme and readme.count("[compare](") == 15  # one per setting of the 15 children
     assert {f.name for f in files} == {"table1.csv", "table2.csv", "baselines.csv", "README.md"}
     for fig in ("fig6a.png", "fig6b.png", "fig7.png", "balancer.png"):
         assert (tmp / "results" / "delivery" / fig).stat().st_size > 10_000

@@ -17,7 +17,7 @@ from oprl_cli.config import ConfigError, RunConfig, from_toml
 from oprl_cli.registry import make_env
 from oprl_cli.stats import fmt_interval, fmt_iqm, fmt_probability
 from oprl_cli.tables.figures import learning_curves, plot_curves
-from oprl_cli.tables.report import TableSet, provenance
+from oprl_cli.tables.report import TableSet, provenance, run_links
 from oprl_cli.tracking import Tracker
 
 # --- charging & delivery: Tables I, II, the baselines, Figs. 6 and 7 --------------------------------
@@ -266,7 +266,7 @@ def delivery_tables(tracker: Tracker, budget: str, out: Path, experiments: Path 
             "OP-RL's balancer over training (seed 0 of each configuration: " + balanced + "): the Pareto-only share "
             "of the ordered pairs, the largest logit gap, and w_charges at the buffer's charges by battery"
         )
-    return TableSet("delivery", budget, tables, figures, notes, provenance(tracker, col))
+    return TableSet("delivery", budget, tables, figures, notes, provenance(tracker, col), links=run_links(tracker, col))
 
 
 def _ablation(tracker: Tracker, baselines: Collected, experiments: Path | None) -> Collected | None:

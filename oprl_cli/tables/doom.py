@@ -13,7 +13,7 @@ from oprl_cli.collect import MISSING, Cell, Collected, collect
 from oprl_cli.config import RunConfig
 from oprl_cli.stats import fmt_interval
 from oprl_cli.tables.figures import learning_curves, plot_curves
-from oprl_cli.tables.report import TableSet, provenance
+from oprl_cli.tables.report import TableSet, provenance, run_links
 from oprl_cli.tracking import Tracker
 
 DOOM_OBJECTIVES = ("kills", "clips", "medkits")
@@ -147,7 +147,7 @@ def doom_tables(tracker: Tracker, budget: str, out: Path, experiments: Path | No
         "fig10.png": "Fig. 10 analogue: OP-RL's weights against health (colour: ammo) at kills, clips and medkits; "
         + fig10,
     }
-    return TableSet("doom", budget, tables, figures, col.notes, provenance(tracker, col))
+    return TableSet("doom", budget, tables, figures, col.notes, provenance(tracker, col), links=run_links(tracker, col))
 
 
 # --- any MO-Gymnasium env (`mo:<id>`, issue 9): per-objective returns, OP-RL's weights, learning curves -----

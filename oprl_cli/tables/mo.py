@@ -15,7 +15,7 @@ from oprl_cli.collect import MISSING, Collected, collect
 from oprl_cli.registry import env_info, make_env
 from oprl_cli.stats import fmt_interval
 from oprl_cli.tables.figures import learning_curves, plot_curves
-from oprl_cli.tables.report import TableSet, provenance
+from oprl_cli.tables.report import TableSet, provenance, run_links
 from oprl_cli.tracking import Tracker
 
 
@@ -97,4 +97,4 @@ def mo_tables(
     }
     main = (overrides or {}).get("mo.main")
     flags = f" --main {main}" if main is not None else ""
-    return TableSet(env, budget, tables, figures, col.notes, provenance(tracker, col), flags)
+    return TableSet(env, budget, tables, figures, col.notes, provenance(tracker, col), flags, run_links(tracker, col))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +11,7 @@ import pandas as pd
 
 from oprl_cli.collect import MISSING, Collected
 from oprl_cli.runner import experiment_name
-from oprl_cli.tracking import Tracker
+from oprl_cli.tracking import Tracker, compare_view, ui_command
 
 
 def render(frame: pd.DataFrame, fmt: str) -> str:
@@ -34,6 +34,8 @@ class TableSet:
     provenance: dict[str, str]
     flags: str = ""
     """Extra flags of the regenerating command (`--main` of an mo: env)."""
+    links: list[str] = field(default_factory=list)
+    """Per (grid, setting): a link to MLflow's comparison of the runs behind that row (`run_links`)."""
 
 
 def latest_sweep(tracker: Tracker, env: str, budget: str | None = None) -> Any | None:
@@ -70,6 +72,24 @@ def provenance(tracker: Tracker, col: Collected) -> dict[str, str]:
     }
 
 
+def run_links(tracker: Tracker, col: Collected) -> list[str]:
+    """Markdown lines, one per (grid, setting) with runs: MLflow's compare view of those runs, served by
+    `mlflow ui` on the store they are in (for an archive: the store it was exported from)."""
+
+    experiment_id = tracker.find_experiment(experiment_name(col.env))
+    if experiment_id is None:
+        return []
+    uri = getattr(tracker, "exported_from", tracker.uri)
+    lines = []
+    for cell in col.cells.values():
+        ids = sorted(cell.runs["run_id"]) if len(cell.runs) else []
+        if ids:
+            lines.append(
+                f"- {cell.grid} / {cell.setting} ({len(ids)} runs): [compare]({compare_view(uri, experiment_id, ids)})"
+            )
+    return lines
+
+
 def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
     """Write the tables in `fmt` and a README.md index with provenance; returns the files."""
     ext = {"markdown": "md", "csv": "csv", "latex": "tex"}[fmt]
@@ -94,6 +114,10 @@ def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
     for stem, (title, frame) in ts.tables.items():
         lines += ["", f"## {title}", "", f"File: `{stem}.{ext}`", "", frame.to_markdown(index=False)]
     lines += ["", "## Figures", ""] + [f"- `{name}`: {caption}" for name, caption in ts.figures.items()]
+    if ts.links:
+        serve = ts.provenance.get("exported from", ts.provenance["tracking store"]).split(" at ")[0]
+        lines += ["", "## The runs behind each row", "", f"Serve the store (`{ui_command(serve)}`), then:", ""]
+        lines += ts.links
     lines += ["", "## Notes", ""] + ([f"- {n}" for n in ts.notes] or ["- every expected run was found"])
     readme = out / "README.md"
     readme.write_text("\n".join(lines) + "\n")
