@@ -12,8 +12,10 @@ as a column; it prints what it found, writes the screenshot, and exits 1 otherwi
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -53,7 +55,7 @@ def serve(uri: str, port: int, timeout: float = 180.0) -> subprocess.Popen:
                     return proc
         except OSError:
             time.sleep(1)
-    proc.kill()
+    os.killpg(proc.pid, signal.SIGTERM)
     raise RuntimeError(f"mlflow ui on port {port} did not answer /health within {timeout:.0f} s")
 
 
@@ -100,7 +102,7 @@ def check(uri: str, env: str, screenshot: Path | None) -> list[str]:
     try:
         dom = render(url, screenshot)
     finally:
-        proc.kill()
+        os.killpg(proc.pid, signal.SIGTERM)  # `mlflow ui` runs uvicorn and its workers in its session
         proc.wait()
     shown = set(re.findall(r"(?:delivery|doom|mo-?[\w-]*)__[\w.-]+", dom))
     missing = [] if sweep.info.run_name in shown else [f"the sweep run {sweep.info.run_name}"]
