@@ -4,6 +4,7 @@
 # `make test`: lint and the test suite. Both set up .venv first, from requirements.lock.
 # `make lock`: re-resolve requirements.lock from pyproject.toml (+ constraints.txt) after a dependency change.
 # `make fresh-clone-check`: clone HEAD into a temporary folder and run `make test` there from nothing.
+# `make browser-check`: the runs view of make run's store in a real headless browser (needs chromium).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -52,18 +53,8 @@ browser-check: $(STAMP)
 fresh-clone-check:
 	@dir=$$(mktemp -d /tmp/oprl-fresh.XXXXXX) && git clone -q . $$dir/oprl && cd $$dir/oprl && \
 		start=$$(date +%s) && $(MAKE) test; rc=$$?; \
-		echo "# The check a person would do in a browser: `mlflow ui` on the store `make run` made, the printed link
-# opened in headless Chromium (Debian's `chromium`), the page read; screenshot in results/browser/.
-browser-check: $(STAMP)
-	$(BIN)/python -m oprl_cli.ui_check --store mlruns --env delivery --screenshot results/browser/runs-view.png
-
-fresh-clone-check: make test in a fresh clone of $$(git rev-parse --short HEAD) exited $$rc after $$(( $$(date +%s) - start )) s"; \
-		if [ $$rc -eq 0 ]; then rm -rf $$dir; else echo "# The check a person would do in a browser: `mlflow ui` on the store `make run` made, the printed link
-# opened in headless Chromium (Debian's `chromium`), the page read; screenshot in results/browser/.
-browser-check: $(STAMP)
-	$(BIN)/python -m oprl_cli.ui_check --store mlruns --env delivery --screenshot results/browser/runs-view.png
-
-fresh-clone-check: kept $$dir/oprl"; fi; exit $$rc
+		echo "fresh-clone-check: make test in a fresh clone of $$(git rev-parse --short HEAD) exited $$rc after $$(( $$(date +%s) - start )) s"; \
+		if [ $$rc -eq 0 ]; then rm -rf $$dir; else echo "fresh-clone-check: kept $$dir/oprl"; fi; exit $$rc
 
 clean:
 	rm -rf $(VENV) mlruns
