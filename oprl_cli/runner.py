@@ -297,7 +297,8 @@ def _open_run(
             flush_every=None,
             note=experiment_note(cfg.env),
         )
-        tracker.share_view(experiment_name(cfg.env), list(probe(cfg.env).objective_names), [], replace=False)
+        if not tracker.has_view(tracker.experiment_id(experiment_name(cfg.env))):  # probe only when needed
+            tracker.share_view(experiment_name(cfg.env), list(probe(cfg.env).objective_names), [])
         directory = tracker.checkpoint_dir(handle.run_id)
         handle.set_tags({"checkpoint_dir": str(directory)})
         try:

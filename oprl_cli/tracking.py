@@ -192,14 +192,11 @@ class Tracker:
                 self.client.set_experiment_tag(exp.experiment_id, key, value)
         return exp.experiment_id
 
-    def share_view(self, experiment: str, objectives: list[str], expanded: list[str], replace: bool = True) -> None:
+    def share_view(self, experiment: str, objectives: list[str], expanded: list[str]) -> None:
         """Store the runs view the printed link opens: run name, the greedy evaluation of each objective,
         scheme, setting, seed, gamma as columns, ranked by the main objective's (MLflow then lists the
-        children of a sweep beside it rather than folded under it), the runs in `expanded` unfolded.
-        With `replace=False`, only when the experiment has none yet."""
+        children of a sweep beside it rather than folded under it), the runs in `expanded` unfolded."""
         experiment_id = self.experiment_id(experiment)
-        if not replace and self.has_view(experiment_id):
-            return
         columns = ["attributes.`Run Name`", *(f"metrics.`eval/{o}`" for o in objectives)]
         columns += ["tags.`scheme`", "tags.`setting`", "tags.`seed`", "params.`gamma`", "tags.`budget`"]
         state = {
