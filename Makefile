@@ -1,6 +1,8 @@
-# `make run`: the main job on the embedded default: the paper's baseline sweep on charging & delivery
-# at the quick budget (local MLflow store under ./mlruns/), then its tables and figures in
-# results/quick/delivery/ (the committed results/delivery/ comes from the paper budget).
+# `make run`: the main job on the embedded default, a first look at the method (issue 18): one setting of
+# each scheme of the paper's charging & delivery grid (main-only gamma 0.95, fixed [0.5, 0.5], eq. (10)
+# with delta 9, OP-RL), 3 seeds each, at the medium budget (100,000 env steps a run, where main-only and
+# eq. (10) have converged), tracked in ./mlruns/, then its tables and figures in results/first-look/.
+# The whole grid: `oprl compare baselines --budget paper` (results/delivery/ comes from that budget).
 # `make test`: lint and the test suite. Both set up .venv first, from requirements.lock.
 # `make lock`: re-resolve requirements.lock from pyproject.toml (+ constraints.txt) after a dependency change.
 # `make fresh-clone-check`: clone HEAD into a temporary folder and run `make test` there from nothing.
@@ -26,9 +28,11 @@ $(STAMP): $(LOCK) pyproject.toml
 	$(BIN)/pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
+FIRST_LOOK := --only main:gamma0.95 --only fixed:w0.5-0.5 --only dynamic:eq10-delta9 --only oprl
+
 run: $(STAMP)
-	$(BIN)/oprl compare baselines --env delivery --budget quick
-	$(BIN)/oprl table --env delivery --budget quick --out results/quick
+	$(BIN)/oprl compare baselines --env delivery --budget medium $(FIRST_LOOK)
+	$(BIN)/oprl table --env delivery --budget medium --out results/first-look
 
 test: $(STAMP)
 	$(BIN)/ruff check oprl_cli envs tests

@@ -302,7 +302,9 @@ def compare(
     budget: Annotated[
         str, typer.Option(help="Budget from experiments.toml (shipped: quick, medium, paper).")
     ] = "quick",
-    only: Annotated[list[str] | None, typer.Option(help="Run only this grid (repeatable).")] = None,
+    only: Annotated[
+        list[str] | None, typer.Option(help="Run only this grid, or GRID:SETTING for one of its settings (repeatable).")
+    ] = None,
     workers: Annotated[
         int | None, typer.Option(help="local backend: parallel child runs \\[default: usable cores].")
     ] = None,

@@ -6,6 +6,8 @@ imports cli_results so that its commands are registered."""
 
 from __future__ import annotations
 
+import os
+import sys
 from typing import Annotated, Any
 
 import typer
@@ -20,7 +22,9 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="OP-RL: learn state-dependent weights of auxiliary rewards; train, compare, tabulate.",
 )
-console = Console()
+# Into a log or a pipe (`make run | tee`, nohup) rich would wrap the tables at 80 columns; a file's
+# lines can be as long as a table needs. A terminal (or COLUMNS) keeps its own width.
+console = Console(width=None if sys.stdout.isatty() or "COLUMNS" in os.environ else 160)
 err = Console(stderr=True)
 
 MainObjective = Annotated[

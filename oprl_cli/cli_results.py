@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -124,16 +124,48 @@ def table(
             chosen = budget or (newest.data.tags.get("budget", "quick") if newest else "quick")
             target = out / folder(name, overrides)
             ts = builder(name, overrides)(tracker, chosen, target, experiments)
+            hidden = 0
             for title, frame in ts.tables.values():
-                console.print(rich_table(title, frame))
+                shown = without_missing(frame)
+                hidden += len(frame) - len(shown)
+                console.print(rich_table(title, shown))
+            missing = [n for n in ts.notes if n.startswith("missing run: ")]
             for note in ts.notes:
-                console.print(f"note: {note}", markup=False)
+                if note not in missing:
+                    console.print(f"note: {note}", markup=False)
+            if missing:  # a sweep of a few grids misses many runs of the others: named in the README only
+                console.print(f"note: {len(missing)} expected runs missing (named in {target}/README.md)", markup=False)
+            if hidden:
+                console.print(f"({hidden} rows without finished runs at this budget: in the files only)", markup=False)
+            console.print(budget_line(name, chosen, overrides, experiments), markup=False)
             files = write(ts, target, format)
             console.print(f"wrote {len(files)} files and {len(ts.figures)} figures to {target}/", markup=False)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     if source is None:
         print_browse(tracker, envs)
+
+
+def without_missing(frame: Any) -> Any:
+    """The rows of a table without the settings that have no finished run yet (`seeds` "0/N")."""
+    if "seeds" not in frame.columns:
+        return frame
+    return frame[~frame["seeds"].astype(str).str.startswith("0/")]
+
+
+def budget_line(env: str, budget: str, overrides: dict[str, Any], experiments: Path | None) -> str:
+    """What the budget of a table was, in env steps, against the paper's."""
+    from oprl_cli.config import resolve
+
+    steps = resolve(env, budget, overrides, experiments).total_steps
+    line = f"budget {budget}: {steps:,} env steps per run, each row the greedy evaluation at its end"
+    if budget != "paper":
+        try:
+            paper = resolve(env, "paper", overrides, experiments).total_steps
+        except ConfigError:
+            return line
+        line += f"; the paper budget is {paper:,} (--budget paper)"
+    return line
 
 
 @app.command()

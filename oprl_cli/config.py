@@ -804,7 +804,8 @@ def expand(
 
     Args:
         seeds: use seeds 0..seeds-1 instead of the file's seed list.
-        only: names of the grids to run (default: all).
+        only: the grids to run (default: all), each `GRID` (every setting) or `GRID:SETTING` (one setting,
+            named as in run names and tables: gamma0.95, w0.5-0.5, eq10-delta9, M300-K150).
         overrides: settings applied to every child, above the grids (the CLI's `--main`).
     """
     exp = _env_experiments(env, experiments)
@@ -815,25 +816,43 @@ def expand(
             + ("" if comparison == "baselines" else f' with comparison = "{comparison}"')
             + ")"
         )
-    unknown = [n for n in only or [] if n not in grids]
-    if unknown:
-        raise ConfigError(f"--only {unknown[0]!r}: unknown grid for env {env!r}; allowed: {', '.join(grids)}")
+    wanted: dict[str, set[str] | None] = {}  # grid -> its settings to run (None: all of them)
+    for item in only or []:
+        name, _, setting = item.partition(":")
+        if name not in grids:
+            raise ConfigError(f"--only {item!r}: unknown grid for env {env!r}; allowed: {', '.join(grids)}")
+        if not setting:
+            wanted[name] = None
+        elif wanted.get(name, set()) is not None:
+            wanted.setdefault(name, set()).add(setting)  # type: ignore[union-attr]
     if seeds is not None and seeds < 1:
         raise ConfigError(f"--seeds {seeds}: must be >= 1")
     seed_list = tuple(range(seeds)) if seeds is not None else exp.seeds
     children = []
     for name, grid in grids.items():
-        if only and name not in only:
+        if only and name not in wanted:
             continue
         source = f"{exp.source}: [{env}.grids.{name}] "
+        mine = []
         for point in grid.points():
             for seed in seed_list:
                 layer = {**grid.set, "scheme.name": grid.scheme, **point, "seed": seed}
                 try:
-                    children.append((name, _resolve(exp, budget, [(layer, source), (overrides or {}, "")])))
+                    mine.append((name, _resolve(exp, budget, [(layer, source), (overrides or {}, "")])))
                 except ConfigError as exc:
                     text = str(exc)
                     raise ConfigError(text if text.startswith(str(exp.source)) else source + text) from None
+        settings = wanted.get(name)
+        if settings is not None:
+            known = list(dict.fromkeys(cfg.setting for _, cfg in mine))
+            missing = sorted(settings - set(known))
+            if missing:
+                raise ConfigError(
+                    f"--only {name + ':' + missing[0]!r}: grid {name!r} has no setting {missing[0]!r}; "
+                    f"allowed: {', '.join(known)}"
+                )
+            mine = [(n, cfg) for n, cfg in mine if cfg.setting in settings]
+        children.extend(mine)
     return children
 
 

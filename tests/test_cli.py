@@ -177,6 +177,10 @@ def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, args, need
         (["compare", "baselines", "--backend", "slurm"], "'slurm' is not one of 'local', 'ray'"),
         (["compare", "baselines", "--workers", "0"], "--workers 0: must be >= 1"),
         (["compare", "baselines", "--only", "nope"], "--only 'nope': unknown grid for env 'delivery'"),
+        (
+            ["compare", "baselines", "--only", "main:gamma0.5"],
+            "--only 'main:gamma0.5': grid 'main' has no setting 'gamma0.5'; allowed: gamma0.9, gamma0.95, gamma0.99",
+        ),
         (["compare", "baselines", "--seeds", "0"], "--seeds 0: must be >= 1"),
         (["compare", "baselines", "--budget", "huge"], "unknown budget 'huge'"),
         (["table", "--env", "mars"], "unknown env 'mars' for tables"),

@@ -11,6 +11,7 @@ from oprl_cli.config import (
     HASH_BASELINE,
     ConfigError,
     RunConfig,
+    expand,
     from_toml,
     parse_set,
     resolve,
@@ -89,6 +90,25 @@ def test_unknown_env_and_budget():
         resolve("doom2", "quick", {}, EXPERIMENTS)
     with pytest.raises(ConfigError, match="unknown budget 'huge' for env 'delivery'; allowed: quick, medium, paper"):
         resolve("delivery", "huge", {}, EXPERIMENTS)
+
+
+def test_only_picks_whole_grids_or_single_settings():
+    names = [
+        cfg.run_name
+        for _, cfg in expand("delivery", "quick", 2, ["main:gamma0.95", "dynamic:eq10-delta9", "oprl"], EXPERIMENTS)
+    ]
+    assert names == [
+        "delivery__main__gamma0.95__s0",
+        "delivery__main__gamma0.95__s1",
+        "delivery__dynamic__eq10-delta9__s0",
+        "delivery__dynamic__eq10-delta9__s1",
+        "delivery__oprl__M300-K150__s0",
+        "delivery__oprl__M300-K150__s1",
+    ]
+    # a whole grid named beside one of its settings runs the whole grid
+    assert len(expand("delivery", "quick", 1, ["main:gamma0.9", "main"], EXPERIMENTS)) == 3
+    with pytest.raises(ConfigError, match="grid 'fixed' has no setting 'w0.6-0.4'; allowed: w0.9-0.1, w0.7-0.3"):
+        expand("delivery", "quick", 1, ["fixed:w0.6-0.4"], EXPERIMENTS)
 
 
 def test_experiments_file_errors_name_the_file_and_line(tmp_path):

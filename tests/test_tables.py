@@ -84,6 +84,19 @@ def test_a_missing_run_is_a_dash_with_a_note(swept, tmp_path):
     assert empty.tables["table1"][1]["deliveries"].iloc[0] == MISSING
 
 
+def test_the_screen_leaves_out_the_rows_without_runs_the_files_keep_them(swept, tmp_path):
+    _, path, store = swept
+    argv = ["table", "--budget", "paper", "--out", str(tmp_path), "--tracking-uri", store, "--experiments", str(path)]
+    result = CliRunner().invoke(app, argv)
+    assert result.exit_code == 0, result.output
+    words = " ".join(result.output.split())
+    assert "rows without finished runs at this budget: in the files only" in words
+    assert "note: 15 expected runs missing (named in" in words and "missing run:" not in words
+    assert "exact optimum" in words and "δ = 5" not in words  # the DP row rests on no run; eq. (10) has none
+    assert "budget paper: 400,000 env steps per run" in words and "the paper budget is" not in words
+    assert "eq. (10), δ = 5" in (tmp_path / "delivery" / "table1.md").read_text()
+
+
 def test_table_cli_writes_results_in_each_format(swept, tmp_path):
     _, path, store = swept
     for fmt, ext in (("markdown", "md"), ("latex", "tex")):
@@ -93,6 +106,8 @@ def test_table_cli_writes_results_in_each_format(swept, tmp_path):
         assert result.exit_code == 0, result.output
         assert (tmp_path / "delivery" / f"table1.{ext}").exists()
     assert "Table I" in result.output and "Table II" in result.output and "wrote 4 files and 4 figures" in result.output
+    words = " ".join(result.output.split())
+    assert "budget tiny: 400 env steps per run" in words and "the paper budget is 400,000 (--budget paper)" in words
     assert "exact optimum (DP)" in (tmp_path / "delivery" / "table1.tex").read_text()
     bad = CliRunner().invoke(app, ["table", "--format", "docx", "--tracking-uri", store])
     assert bad.exit_code == 2
