@@ -78,24 +78,21 @@ def check(uri: str, env: str, screenshot: Path | None) -> list[str]:
     """Serve `uri`, open the printed runs-view link of `env`, return what is missing (empty: the check passes)."""
     from oprl_cli.registry import probe
     from oprl_cli.runner import experiment_name
+    from oprl_cli.tables.report import latest_sweep
     from oprl_cli.tracking import Tracker, runs_view
 
     tracker = Tracker(uri)
     experiment_id = tracker.find_experiment(experiment_name(env))
-    runs = tracker.search_runs(experiment_name(env))
-    sweeps = sorted((r for r in runs if r.data.tags.get("sweep")), key=lambda r: r.info.start_time, reverse=True)
-    family = {
-        s.info.run_id: [r.info.run_name for r in runs if r.data.tags.get("mlflow.parentRunId") == s.info.run_id]
-        for s in sweeps
-    }
-    sweep = next((s for s in sweeps if family[s.info.run_id]), None)  # a rerun that skipped every child has none
+    sweep = latest_sweep(tracker, env, with_children=True)
     if experiment_id is None or sweep is None:
         return [f"no sweep of {env} with children in {uri}: run `make run` (or `oprl compare baselines`) first"]
-    children = family[sweep.info.run_id]
+    runs = tracker.search_runs(experiment_name(env))
+    children = [r.info.run_name for r in runs if r.data.tags.get("mlflow.parentRunId") == sweep.info.run_id]
     main = probe(env).objective_names[0]
     if not tracker.has_view(experiment_id):  # a store older than the view: store it as a sweep would
         print("the experiment has no oprl runs view yet (made before it existed); storing it")
-        tracker.share_view(experiment_name(env), list(probe(env).objective_names), [s.info.run_id for s in sweeps])
+        sweeps = [r.info.run_id for r in runs if r.data.tags.get("sweep")]
+        tracker.share_view(experiment_name(env), list(probe(env).objective_names), sweeps)
     port = _free_port()
     url = runs_view(uri, experiment_id).replace("http://127.0.0.1:5000", f"http://127.0.0.1:{port}")
     proc = serve(uri, port)

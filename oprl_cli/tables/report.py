@@ -35,15 +35,21 @@ class TableSet:
     flags: str = ""
     """Extra flags of the regenerating command (`--main` of an mo: env)."""
     links: list[str] = field(default_factory=list)
-    """Per (grid, setting): a link to MLflow's comparison of the runs behind that row (`run_links`)."""
+    """The README's section linking, per (grid, setting), MLflow's comparison of the runs behind that row
+    (`run_links`)."""
 
 
-def latest_sweep(tracker: Tracker, env: str, budget: str | None = None) -> Any | None:
-    """The newest sweep parent run of `env` (of `budget` if given), or None."""
+def latest_sweep(tracker: Tracker, env: str, budget: str | None = None, with_children: bool = False) -> Any | None:
+    """The newest sweep parent run of `env` (of `budget` if given; with child runs if asked: a rerun that
+    skipped every child has none), or None."""
+    runs = tracker.search_runs(experiment_name(env))
+    parents = {r.data.tags.get("mlflow.parentRunId") for r in runs} if with_children else set()
     sweeps = [
         r
-        for r in tracker.search_runs(experiment_name(env))
-        if r.data.tags.get("sweep") and (budget is None or r.data.tags.get("budget") == budget)
+        for r in runs
+        if r.data.tags.get("sweep")
+        and (budget is None or r.data.tags.get("budget") == budget)
+        and (not with_children or r.info.run_id in parents)
     ]
     return max(sweeps, key=lambda r: r.info.start_time) if sweeps else None
 
@@ -73,8 +79,8 @@ def provenance(tracker: Tracker, col: Collected) -> dict[str, str]:
 
 
 def run_links(tracker: Tracker, col: Collected) -> list[str]:
-    """Markdown lines, one per (grid, setting) with runs: MLflow's compare view of those runs, served by
-    `mlflow ui` on the store they are in (for an archive: the store it was exported from)."""
+    """The README's section of links, one per (grid, setting) with runs: MLflow's compare view of those runs,
+    served by `mlflow ui` on the store they are in (for an archive: the store it was exported from)."""
 
     experiment_id = tracker.find_experiment(experiment_name(col.env))
     if experiment_id is None:
@@ -87,7 +93,9 @@ def run_links(tracker: Tracker, col: Collected) -> list[str]:
             lines.append(
                 f"- {cell.grid} / {cell.setting} ({len(ids)} runs): [compare]({compare_view(uri, experiment_id, ids)})"
             )
-    return lines
+    if not lines:
+        return []
+    return ["## The runs behind each row", "", f"Serve the store (`{ui_command(uri)}`), then:", "", *lines]
 
 
 def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
@@ -115,9 +123,7 @@ def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
         lines += ["", f"## {title}", "", f"File: `{stem}.{ext}`", "", frame.to_markdown(index=False)]
     lines += ["", "## Figures", ""] + [f"- `{name}`: {caption}" for name, caption in ts.figures.items()]
     if ts.links:
-        serve = ts.provenance.get("exported from", ts.provenance["tracking store"]).split(" at ")[0]
-        lines += ["", "## The runs behind each row", "", f"Serve the store (`{ui_command(serve)}`), then:", ""]
-        lines += ts.links
+        lines += ["", *ts.links]
     lines += ["", "## Notes", ""] + ([f"- {n}" for n in ts.notes] or ["- every expected run was found"])
     readme = out / "README.md"
     readme.write_text("\n".join(lines) + "\n")
