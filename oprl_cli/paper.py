@@ -1,4 +1,5 @@
-"""Values the paper reports, typed in from `op-rl-paper.md` and shown beside ours, labelled as the
+"""Values the paper reports (Ren, Guo, Chen, "Orientation-Preserving Rewards' Balancing in Reinforcement
+Learning", IEEE TNNLS 2022), typed in from its tables and text and shown beside ours, labelled as the
 paper's. Nothing else in oprl's tables is typed in by hand."""
 
 from __future__ import annotations

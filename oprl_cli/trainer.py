@@ -1,6 +1,6 @@
 """THE training loop, shared by every learner and every reward scheme.
 
-Data flows one way (DESIGN.md): env.step -> reward VECTORS -> the learner's storage -> at learning
+Data flows one way (ARCHITECTURE.md, Data flow): env.step -> reward VECTORS -> the learner's storage -> at learning
 time the scheme turns vectors into scalars with its CURRENT weights -> learner update -> metrics
 dict -> the `log` callback (tracking). Learners and schemes never log.
 """

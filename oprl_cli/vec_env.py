@@ -98,7 +98,8 @@ def _worker(remote, parent_remote, cfg, indices: list[int], cpu: int | None) -> 
     import torch
 
     parent_remote.close()
-    torch.set_num_threads(1)  # DESIGN.md: with env workers, two torch threads collapsed throughput
+    # ARCHITECTURE.md, Measured facts: with env workers, two torch threads collapsed throughput
+    torch.set_num_threads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the trainer handles it
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})

@@ -74,7 +74,7 @@ class DoomDefendLineAcidEnv(gym.Env):
     Args:
         scenario: the scenario settings (a `Scenario` or a dict of its fields); defaults to the paper's rules.
         screen_size: side of the square grayscale observation.
-        cpu: a core to pin the engine process to (DESIGN.md: unpinned it ran up to 3x slower); None = no pin.
+        cpu: a core to pin the engine process to (ARCHITECTURE.md, Measured facts: unpinned it ran up to 3x slower); None = no pin.
         privileged: also collect object positions every step (`engine_view()`), for the scripted agent.
         render_mode: "rgb_array" returns the engine's screen (grayscale, as RGB) from `render()`.
         cache_dir: where the generated WAD and .cfg are kept (default `$OPRL_CACHE/doom` or ~/.cache/oprl/doom).

@@ -6,7 +6,7 @@ and the ViZDoom .cfg. No ACS, no binary map tools: the engine builds BSP nodes i
 without ZNODES, monsters replace themselves from their Death states, items respawn through the engine's
 `sv_itemrespawn`, and the acid is UDMF sector damage.
 
-Exact pickup counts (DESIGN.md): every clip or medkit pickup also gives one unit of a "tally" ammo type
+Exact pickup counts (ARCHITECTURE.md, Measured facts): every clip or medkit pickup also gives one unit of a "tally" ammo type
 used by a dummy weapon in slot 8 (clips) or 9 (medkits), so ViZDoom's AMMO8 / AMMO9 game variables count
 pickups exactly; kills are the engine's KILLCOUNT.
 

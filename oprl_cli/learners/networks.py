@@ -28,8 +28,8 @@ CNNS = ("small", "nature")
 
 
 def conv_stack(channels: int, cnn: str) -> nn.Sequential:
-    """`small`: 2 conv layers (16, 32 filters), the cheap default measured in DESIGN.md (~1,580 env
-    steps/s with an LSTM on 2 cores); `nature`: the 3-layer DQN-Nature CNN (~950 env steps/s)."""
+    """`small`: 2 conv layers (16, 32 filters), the cheap default (ARCHITECTURE.md, Measured facts: ~1,580
+    env steps/s with an LSTM on 2 cores); `nature`: the 3-layer DQN-Nature CNN (~950 env steps/s)."""
     if cnn == "small":
         return nn.Sequential(
             nn.Conv2d(channels, 16, 8, stride=4), nn.ReLU(), nn.Conv2d(16, 32, 4, stride=2), nn.ReLU(), nn.Flatten()

@@ -1,0 +1,36 @@
+"""The repository stands alone: what its docs and code cite is inside it (or the paper, cited by title)."""
+
+import re
+import subprocess
+
+from conftest import ROOT
+
+OUTSIDE = re.compile(r"\.\./shared|DESIGN\.md|op-rl-paper\.md")
+
+
+def tracked_text_files():
+    names = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    for name in names.splitlines():
+        path = ROOT / name
+        if path.suffix in {".py", ".md", ".toml", ".txt", ".cfg"} or path.name in {"Makefile", "run"}:
+            yield path
+
+
+def test_nothing_cites_a_file_outside_the_repository():
+    hits = [
+        f"{path.relative_to(ROOT)}:{n}: {line.strip()}"
+        for path in tracked_text_files()
+        if path.name != "test_docs.py"
+        for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1)
+        if OUTSIDE.search(line)
+    ]
+    assert not hits, "\n".join(hits)
+
+
+def test_the_architecture_document_names_every_room_of_the_package():
+    text = (ROOT / "ARCHITECTURE.md").read_text()
+    rooms = {p.stem for p in (ROOT / "oprl_cli").glob("*.py") if p.stem != "__init__"}
+    rooms |= {p.name for p in (ROOT / "oprl_cli").iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    rooms |= {p.stem for p in (ROOT / "oprl_cli" / "balance").glob("*.py") if p.stem != "__init__"}
+    missing = sorted(r for r in rooms if not re.search(rf"\b{re.escape(r)}(\.py|/)", text))
+    assert not missing, f"ARCHITECTURE.md does not say what these are: {missing}"
