@@ -437,7 +437,8 @@ from oprl_cli import cli_results  # noqa: E402, F401  (registers runs, table, ex
 
 
 def main() -> None:
-    """Console entry point: usage errors become one line on stderr with exit code 2."""
+    """Console entry point: usage errors become one line on stderr with exit code 2; an engine that fails
+    to start or a store failing mid-command one line with exit code 1."""
     try:
         code = app(standalone_mode=False)
     except NoArgsIsHelpError:
@@ -452,8 +453,12 @@ def main() -> None:
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except Exception as exc:  # a store or server failing mid-command: one line, no traceback
+        from oprl_cli.registry import EnvStartError
         from oprl_cli.tracking import TRACKING_ERRORS
 
+        if isinstance(exc, EnvStartError):  # an engine that fails to start is not bad input: exit 1
+            err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+            sys.exit(1)
         if not isinstance(exc, TRACKING_ERRORS):
             raise
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

@@ -17,6 +17,11 @@ if TYPE_CHECKING:
     from oprl_cli.config import RunConfig
 
 
+class EnvStartError(RuntimeError):
+    """The env's engine failed to start (ViZDoom's own exception types, a missing display, ...): not a bad
+    setting, so `oprl` reports it with the engine's message and exit code 1 (bad settings are exit 2)."""
+
+
 @dataclass(frozen=True)
 class EnvSpec:
     """A named environment: its Gymnasium id, the RunConfig field holding its constructor settings,
@@ -109,7 +114,8 @@ def feature(obs: Any, info: EnvInfo, name: str) -> Any:
 
 
 def _make_checked(cfg: RunConfig) -> gym.Env:
-    """make_env, with every way it can fail turned into one ConfigError line."""
+    """make_env, with every way it can fail turned into one line: a ConfigError for what the user can fix in
+    the settings or the install, an EnvStartError for an engine that fails to start."""
     from oprl_cli.config import ConfigError
 
     try:
@@ -132,7 +138,7 @@ def _make_checked(cfg: RunConfig) -> gym.Env:
         ) from None
     except Exception as exc:  # the engine failed to start (ViZDoom raises its own exception types)
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise ConfigError(f"env {cfg.env!r} failed to start: {type(exc).__name__}: {message}") from None
+        raise EnvStartError(f"env {cfg.env!r} failed to start: {type(exc).__name__}: {message}") from None
 
 
 def check_config(cfg: RunConfig) -> EnvInfo:

@@ -402,6 +402,27 @@ def test_vizdoom_missing_is_one_line_and_writes_nothing(tmp_path):
     assert not (tmp_path / "mlruns").exists()
 
 
+def test_an_engine_that_fails_to_start_is_exit_1_with_its_message_and_writes_nothing(tmp_path):
+    """Not bad input (exit 2) but a failure of the machine: a ViZDoom whose init() raises its own error."""
+    shadow = tmp_path / "shadow" / "vizdoom"
+    shadow.mkdir(parents=True)
+    (shadow / "__init__.py").write_text(
+        "class ViZDoomErrorException(Exception):\n    pass\n\n\n"
+        "class DoomGame:\n"
+        "    def load_config(self, path):\n        pass\n\n"
+        "    def set_objects_info_enabled(self, on):\n        pass\n\n"
+        "    def init(self):\n        raise ViZDoomErrorException('Could not initialize SDL video: no display')\n"
+    )
+    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    result = oprl_cli("train", "--env", "doom", "--tracking-uri", store, env={"PYTHONPATH": str(shadow.parent)})
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line == (
+        "error: env 'doom' failed to start: ViZDoomErrorException: Could not initialize SDL video: no display"
+    )
+    assert not (tmp_path / "mlruns").exists()
+
+
 def test_a_corrupt_cached_scenario_is_rewritten_instead_of_crashing_the_engine(tmp_path):
     from envs.doom.env import DoomDefendLineAcidEnv
     from envs.doom.scenario import WAD_NAME, Scenario, build, generate
