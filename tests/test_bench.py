@@ -2,8 +2,11 @@
 
 import json
 
+import pytest
 from conftest import oprl_cli
 from mlflow.tracking import MlflowClient
+
+from oprl_cli.bench import Sizes
 
 
 def test_bench_writes_json_markdown_and_an_mlflow_run(tmp_path, store):
@@ -15,8 +18,10 @@ def test_bench_writes_json_markdown_and_an_mlflow_run(tmp_path, store):
     assert [n for n in names if n.startswith("OP-Pareto ranking, M = ")] == [
         f"OP-Pareto ranking, M = {m}" for m in (100, 300, 1000, 3000)
     ]
-    for figure in data["figures"]:
-        assert figure["repeats"] >= 1 and figure["min"] <= figure["median"] <= figure["max"]
+    for figure in data["figures"]:  # measured: the quick sizes' repeats (a fitted exponent: one value)
+        assert figure["repeats"] == (1 if "fitted" in figure["figure"] else Sizes.quick().repeats), figure
+        if figure["limit"]:
+            assert figure["ratio"] == pytest.approx(figure["median"] / figure["limit"], rel=2e-3, abs=1e-3)
     exponent = next(f for f in data["figures"] if f["figure"].startswith("OP-Pareto ranking: fitted growth"))
     assert 1.0 < exponent["median"] < 3.0  # all pairs: about M^2, whatever the machine's speed
     assert (
@@ -25,7 +30,11 @@ def test_bench_writes_json_markdown_and_an_mlflow_run(tmp_path, store):
     )
     client = MlflowClient(store)
     (run,) = client.search_runs([client.get_experiment_by_name("oprl-bench").experiment_id])
-    assert run.info.status == "FINISHED" and "bench/balancer/OP_Pareto_ranking_M_300" in run.data.metrics
+    assert run.info.status == "FINISHED"
+    m300 = next(f for f in data["figures"] if f["figure"] == "OP-Pareto ranking, M = 300")
+    assert run.data.metrics["bench/balancer/OP_Pareto_ranking_M_300"] == pytest.approx(
+        m300["median"], rel=1e-3, abs=1e-4
+    )
     assert {"bench.json", "README.md"} <= {a.path for a in client.list_artifacts(run.info.run_id)}
 
 

@@ -6,6 +6,7 @@ two-node Ray cluster (a head started with `ray start --head`, a second node join
 address, not 127.0.0.1 (ray-project/ray#26293). Everything is shut down at the end."""
 
 import contextlib
+import importlib.util
 import os
 import signal
 import socket
@@ -24,7 +25,10 @@ from oprl_cli.config import expand
 from oprl_cli.sweep import Child, RayBackend, run_sweep
 from oprl_cli.tracking import Tracker
 
-pytest.importorskip("ray")
+# Only the tests that start Ray need it; the tracking-server tests and the missing-Ray message run without it.
+needs_ray = pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None, reason="Ray is not installed (the ray extra: pip install -e '.[ray]')"
+)
 BIN = Path(sys.executable).parent
 
 
@@ -140,6 +144,7 @@ def children_runs(client, parent_id):
     return client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent_id}'")
 
 
+@needs_ray
 def test_a_ray_sweep_on_two_nodes_against_a_tracking_server_then_a_table_from_it(
     tmp_path, server, ray_cluster, ray_token
 ):
@@ -199,6 +204,7 @@ def test_a_ray_sweep_on_two_nodes_against_a_tracking_server_then_a_table_from_it
     assert len(children_runs(client, parent.info.run_id)) == 4
 
 
+@needs_ray
 def test_a_killed_ray_worker_fails_its_child_only_and_a_rerun_completes(
     tmp_path, server, ray_cluster, ray_token, monkeypatch
 ):
@@ -244,6 +250,7 @@ def test_a_killed_ray_worker_fails_its_child_only_and_a_rerun_completes(
     assert {c.cfg.config_hash for c in children} <= set(hashes)
 
 
+@needs_ray
 @pytest.mark.parametrize(
     ("client", "reason"),
     [
@@ -276,6 +283,7 @@ def test_a_cluster_refusing_the_clients_token_is_one_line_and_nothing_is_written
     assert not store.search_runs([e.experiment_id for e in store.search_experiments()])
 
 
+@needs_ray
 def test_the_ray_backend_without_an_address_uses_the_local_runtimes_own_token(tmp_path):
     """A home with no token: the local runtime generates ~/.ray/auth_token itself and runs the sweep."""
     home = tmp_path / "home"
@@ -330,6 +338,7 @@ def test_an_unreachable_tracking_server_is_one_line_within_seconds(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@needs_ray
 def test_ray_refuses_a_local_store_for_a_remote_cluster(tmp_path):
     store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
     result = oprl_cli(

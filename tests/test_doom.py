@@ -192,24 +192,31 @@ def test_medkit_gives_fifteen_caps_at_forty_and_is_refused_at_full_health(cache)
 
 @pytest.mark.parametrize("respawn", [60, 175])
 def test_items_reappear_after_their_delay(cache, respawn):
-    """Pick a clip, then shuttle on and off its spot with an empty pistol: the next pickup is one delay later."""
-    # one round per clip, so emptying the pistol between visits takes one shot
+    """Pick a clip, step off its spot and wait: the engine's respawn fog marks the clip's return one delay
+    later (to one frame-skip step, the resolution tics are read at), and the clip can be picked again."""
+    # one round per clip, so emptying the pistol after the first pickup takes one shot
     env = make(cache, replace(ARENA, start_ammo=0, max_ammo=1, clip_ammo=1, item_respawn_tics=respawn))
     env.reset(seed=0)
     spot = env.scenario.item_spots["clip"][0]
-    away = (spot[0] + 40, spot[1] + 60)
-    pickups = []
-    while len(pickups) < 2 and env.engine_view().tic < 3 * respawn + 400:
-        for goal in (spot, away):
-            pickups += [tic for tic, got in walk_path(env, goal) if got[1]]
-        while env.engine_view().ammo:  # empty the pistol so the next clip is not refused
-            env.step(A["attack"])
+
+    def fog_on_spot():
+        return any(o.name == "ItemFog" and math.dist((o.x, o.y), spot) < 8 for o in env.engine_view().objects)
+
+    (picked,) = [tic for tic, got in walk_path(env, spot) if got[1]]
+    away, back = (spot[0] + 40, spot[1] + 60), None
+    while back is None and env.engine_view().tic < picked + respawn + 100:  # looked at after every step
+        view = env.engine_view()
+        if math.dist(away, (view.x, view.y)) >= 12:
+            env.step(steer(view, away))  # off the spot
+        else:  # then empty the pistol (the clip is refused while it is full) and stay put
+            env.step(A["attack"] if view.ammo else A["turn_left"])
+        back = env.engine_view().tic if fog_on_spot() else None
+    assert back is not None, "no respawn fog on the clip's spot"
+    assert abs((back - picked) - respawn) <= env.scenario.frame_skip, (picked, back)
+    while env.engine_view().ammo:  # the fog may come before the pistol was emptied
+        env.step(A["attack"])
+    assert any(got[1] for _, got in walk_path(env, spot)), "the clip is not back"
     env.close()
-    assert len(pickups) == 2, pickups
-    delay = pickups[1] - pickups[0]
-    # tics are read at the end of 4-tic steps (hence -4); a shuttle round trip, momentum included, takes
-    # up to ~130 tics, so the pickup that proves the item is back may come that late
-    assert respawn - 4 <= delay <= respawn + 150, delay
 
 
 def test_acid_hurts_at_the_set_interval(cache):

@@ -1,5 +1,6 @@
 """Grid expansion and validation, and real sweeps on the local process pool with a real store."""
 
+import os
 import tomllib
 
 import pytest
@@ -192,7 +193,8 @@ def test_the_papers_doom_grid_expands_to_14_settings_times_3_seeds():
 
 
 def test_a_doom_sweep_runs_children_that_start_their_own_env_workers(tmp_path):
-    """Sweep workers are processes; each Doom child starts pinned env worker processes of its own."""
+    """Sweep workers are processes: each Doom child runs in one of its own and starts its env workers there
+    (env_workers = 2; unpinned, since two children share the machine: LocalBackend pins only with one worker)."""
     data = tomllib.loads(EXPERIMENTS.read_text())
     data["doom"]["seeds"] = [0]
     data["doom"]["defaults"].update({"n_envs": 4, "env_workers": 2, "a2c.n_steps": 5, "eval_episodes": 1})
@@ -204,3 +206,7 @@ def test_a_doom_sweep_runs_children_that_start_their_own_env_workers(tmp_path):
     children = [Child(grid, cfg) for grid, cfg in expand("doom", "tiny", only=["main"], experiments=path)][:2]
     result = run_sweep("baselines", "doom", "tiny", children, tracker, LocalBackend(2), "test")
     assert [r.status for r in result.results] == ["FINISHED", "FINISHED"], [r.error for r in result.results]
+    runs = [MlflowClient(tracker.uri).get_run(r.run_id) for r in result.results]
+    pids = {run.data.tags["pid"] for run in runs}
+    assert len(pids) == 2 and str(os.getpid()) not in pids  # two worker processes, not this one
+    assert all(run.data.params["env_workers"] == "2" and run.data.params["n_envs"] == "4" for run in runs)
