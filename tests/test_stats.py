@@ -44,3 +44,35 @@ def test_bootstrap_interval_covers_a_known_mean_about_95_percent_of_the_time():
         low, high = bootstrap_ci(sample, seed=i)
         covered += low <= 5.0 <= high
     assert covered / 200 == pytest.approx(0.95, abs=0.04)  # percentile intervals run a little narrow at n = 20
+
+
+def test_learning_curves_bin_each_seeds_history_and_band_the_seeds_inside_their_range():
+    """The data behind Figs. 6a/6b/8: planted histories of 2 seeds, 4 bins of 100 env steps each."""
+    import dataclasses
+
+    import pandas as pd
+
+    from oprl_cli.collect import Cell
+    from oprl_cli.config import RunConfig
+    from oprl_cli.tables.figures import learning_curves
+
+    histories = {  # (step, value): seed a climbs 0 -> 3, seed b stays at 1; bin 3 of seed b has no point
+        "a": [(10, 0.0), (60, 0.0), (150, 1.0), (250, 2.0), (399, 3.0)],
+        "b": [(20, 1.0), (120, 1.0), (180, 1.0), (240, 1.0)],
+    }
+
+    class Planted:
+        def metric_history(self, run_id, metric):
+            assert metric == "rollout/deliveries"
+            return histories[run_id]
+
+    cfg = dataclasses.replace(RunConfig(), total_steps=400)
+    cell = Cell("main", "gamma0.95", [cfg, cfg], pd.DataFrame({"run_id": ["a", "b"]}))
+    empty = Cell("fixed", "w0.5-0.5", [cfg], pd.DataFrame({"run_id": []}))
+    curves = learning_curves(Planted(), [cell, empty], "rollout/deliveries", bins=4)
+    assert list(curves) == ["main gamma0.95"]  # a cell without runs draws no curve
+    x, mean, low, high = curves["main gamma0.95"]
+    np.testing.assert_allclose(x, [50, 150, 250, 350])
+    np.testing.assert_allclose(mean, [0.5, 1.0, 1.5, 3.0])  # bin 3: seed a alone
+    assert np.all(low <= mean) and np.all(mean <= high)
+    assert np.all(low >= [0, 1, 1, 3]) and np.all(high <= [1, 1, 2, 3])  # inside the seeds' range per bin
