@@ -112,7 +112,7 @@ def _median_time(fn: Callable[[], Any], repeats: int) -> list[float]:
 
 
 def delivery_cfg(sizes: Sizes, scheme: str, **overrides: Any):
-    from oprl_cli.config import resolve
+    from oprl_cli.experiments import resolve
 
     return resolve("delivery", "quick", {"scheme.name": scheme, "total_steps": sizes.train_steps, **overrides})
 
@@ -121,7 +121,7 @@ def delivery_cfg(sizes: Sizes, scheme: str, **overrides: Any):
 def _filled_oprl(m: int, weight_updates: int):
     """An OP-RL scheme on charging & delivery whose buffer holds `m` synthetic trajectories."""
     from oprl_cli.balance import Trajectory, make_scheme
-    from oprl_cli.config import resolve
+    from oprl_cli.experiments import resolve
     from oprl_cli.registry import env_info, make_env
 
     cfg = resolve(

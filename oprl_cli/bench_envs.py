@@ -140,7 +140,7 @@ def bench_delivery(sizes: Sizes) -> list[Figure]:
 # -- Doom ----------------------------------------------------------------------------------------------------
 def bench_doom(sizes: Sizes) -> list[Figure]:
     from envs.doom.report import parallel_steps_per_second
-    from oprl_cli.config import resolve
+    from oprl_cli.experiments import resolve
 
     cores = sorted(os.sched_getaffinity(0))
     # each in a fresh process pinned with its engine to one core (run in this process after the other

@@ -19,7 +19,7 @@ POPULATIONS = (1, 8, 45)
 
 _CHILD = """
 import dataclasses, json, resource, sys, torch
-from oprl_cli.config import expand
+from oprl_cli.experiments import expand
 from oprl_cli.trainer import MemberSpec, train_population
 torch.set_num_threads(1)
 p, steps = int(sys.argv[1]), int(sys.argv[2])

@@ -128,7 +128,7 @@ def _measure(env: str, budget: str, scheme: str, total_steps: int, every: int) -
     """Train one run with a checkpoint every `every` env steps; print each checkpoint's size and write time."""
     import time
 
-    from oprl_cli.config import resolve
+    from oprl_cli.experiments import resolve
     from oprl_cli.trainer import train
 
     class Timed:

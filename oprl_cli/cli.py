@@ -28,7 +28,8 @@ from oprl_cli.cli_common import (
     print_browse,
     rich_table,
 )
-from oprl_cli.config import ConfigError, parse_set, resolve
+from oprl_cli.config import ConfigError, parse_set
+from oprl_cli.experiments import resolve
 from oprl_cli.names import Backend, Comparison, RuleName, SchemeName
 
 try:  # recent Typer vendors its own copy of click
@@ -334,7 +335,7 @@ def compare(
     """
     from rich.live import Live
 
-    from oprl_cli.config import expand
+    from oprl_cli.experiments import expand
     from oprl_cli.sweep import Child, LocalBackend, RayBackend, run_sweep
 
     if workers is not None and workers < 1:

@@ -114,7 +114,7 @@ def table(
         if builder(name) is None:
             raise fail(f"unknown env {name!r} for tables; allowed: {', '.join(BUILDERS)}, all, mo:<gymnasium id>")
     try:
-        from oprl_cli.config import check_experiments
+        from oprl_cli.experiments import check_experiments
 
         for name in envs:  # the whole experiments file is checked before anything is opened or written
             check_experiments(name, experiments, overrides)
@@ -155,7 +155,7 @@ def without_missing(frame: Any) -> Any:
 
 def budget_line(env: str, budget: str, overrides: dict[str, Any], experiments: Path | None) -> str:
     """What the budget of a table was, in env steps, against the paper's."""
-    from oprl_cli.config import resolve
+    from oprl_cli.experiments import resolve
 
     steps = resolve(env, budget, overrides, experiments).total_steps
     line = f"budget {budget}: {steps:,} env steps per run, each row the greedy evaluation at its end"

@@ -9,7 +9,8 @@ from typing import Any
 
 import pandas as pd
 
-from oprl_cli.config import RunConfig, expand
+from oprl_cli.config import RunConfig
+from oprl_cli.experiments import expand
 from oprl_cli.runner import experiment_name
 from oprl_cli.stats import MISSING
 from oprl_cli.tracking import Tracker

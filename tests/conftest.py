@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from oprl_cli.config import resolve
+from oprl_cli.experiments import resolve
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = ROOT / "experiments.toml"

@@ -6,7 +6,7 @@ import pytest
 import torch
 from conftest import EXPERIMENTS, tiny
 
-from oprl_cli.config import resolve
+from oprl_cli.experiments import resolve
 from oprl_cli.learners.a2c import n_step_returns
 from oprl_cli.registry import make_env
 from oprl_cli.trainer import build, train

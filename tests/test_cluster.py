@@ -21,7 +21,7 @@ from conftest import flat, oprl_cli
 from mlflow.tracking import MlflowClient
 from test_sweep import tiny_experiments
 
-from oprl_cli.config import expand
+from oprl_cli.experiments import expand
 from oprl_cli.sweep import Child, RayBackend, run_sweep
 from oprl_cli.tracking import Tracker
 

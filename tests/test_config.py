@@ -6,17 +6,8 @@ import pytest
 import tomli_w
 from conftest import EXPERIMENTS
 
-from oprl_cli.config import (
-    _OPERATIONAL,
-    HASH_BASELINE,
-    ConfigError,
-    RunConfig,
-    expand,
-    from_toml,
-    parse_set,
-    resolve,
-    settings_hash,
-)
+from oprl_cli.config import _OPERATIONAL, HASH_BASELINE, ConfigError, RunConfig, from_toml, parse_set, settings_hash
+from oprl_cli.experiments import expand, resolve
 
 
 def test_budget_then_overrides_win():

@@ -34,3 +34,25 @@ def test_the_architecture_document_names_every_room_of_the_package():
     rooms |= {p.stem for p in (ROOT / "oprl_cli" / "balance").glob("*.py") if p.stem != "__init__"}
     missing = sorted(r for r in rooms if not re.search(rf"\b{re.escape(r)}(\.py|/)", text))
     assert not missing, f"ARCHITECTURE.md does not say what these are: {missing}"
+
+
+def imported_modules(path):
+    """Every oprl_cli/envs module a file imports, at module level or inside functions."""
+    import ast
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+    return {m for m in found if m.split(".")[0] in ("oprl_cli", "envs")}
+
+
+def test_imports_go_one_way_config_below_registry_below_experiments():
+    """ARCHITECTURE.md, Rooms: config.py knows no env construction; experiments.py sits above both."""
+    pkg = ROOT / "oprl_cli"
+    config, registry = imported_modules(pkg / "config.py"), imported_modules(pkg / "registry.py")
+    assert not config & {"oprl_cli.registry", "oprl_cli.experiments"}, config
+    assert "oprl_cli.experiments" not in registry, registry
+    assert {"oprl_cli.config", "oprl_cli.registry"} <= imported_modules(pkg / "experiments.py")

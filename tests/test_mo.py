@@ -9,7 +9,8 @@ import torch
 from conftest import flat, oprl_cli
 from gymnasium import spaces
 
-from oprl_cli.config import ConfigError, expand, resolve
+from oprl_cli.config import ConfigError
+from oprl_cli.experiments import expand, resolve
 from oprl_cli.learners.networks import BoxScaler, DictEncoder, ImageEncoder, obs_encoder
 
 DST, RG = "mo:deep-sea-treasure-v0", "mo:resource-gathering-v0"

@@ -8,7 +8,8 @@ import tomli_w
 from conftest import EXPERIMENTS
 from mlflow.tracking import MlflowClient
 
-from oprl_cli.config import ConfigError, expand
+from oprl_cli.config import ConfigError
+from oprl_cli.experiments import expand
 from oprl_cli.sweep import Child, LocalBackend, run_sweep
 from oprl_cli.tracking import Tracker
 
