@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
@@ -91,6 +91,7 @@ def table(
     """
     from oprl_cli.archive import Archive
     from oprl_cli.tables import BUILDERS, builder, folder, latest_sweep, write
+    from oprl_cli.tables.report import budget_line, without_missing
 
     if archive is not None and tracking_uri is not None:
         raise fail("--archive and --tracking-uri: give one source of runs, not both")
@@ -137,35 +138,13 @@ def table(
                 console.print(f"note: {len(missing)} expected runs missing (named in {target}/README.md)", markup=False)
             if hidden:
                 console.print(f"({hidden} rows without finished runs at this budget: in the files only)", markup=False)
-            console.print(budget_line(name, chosen, overrides, experiments), markup=False)
+            console.print(budget_line(name, chosen, experiments), markup=False)
             files = write(ts, target, format)
             console.print(f"wrote {len(files)} files and {len(ts.figures)} figures to {target}/", markup=False)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     if source is None:
         print_browse(tracker, envs)
-
-
-def without_missing(frame: Any) -> Any:
-    """The rows of a table without the settings that have no finished run yet (`seeds` "0/N")."""
-    if "seeds" not in frame.columns:
-        return frame
-    return frame[~frame["seeds"].astype(str).str.startswith("0/")]
-
-
-def budget_line(env: str, budget: str, overrides: dict[str, Any], experiments: Path | None) -> str:
-    """What the budget of a table was, in env steps, against the paper's."""
-    from oprl_cli.experiments import resolve
-
-    steps = resolve(env, budget, overrides, experiments).total_steps
-    line = f"budget {budget}: {steps:,} env steps per run, each row the greedy evaluation at its end"
-    if budget != "paper":
-        try:
-            paper = resolve(env, "paper", overrides, experiments).total_steps
-        except ConfigError:
-            return line
-        line += f"; the paper budget is {paper:,} (--budget paper)"
-    return line
 
 
 @app.command()

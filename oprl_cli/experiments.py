@@ -258,21 +258,24 @@ def expand(
             + ("" if comparison == "baselines" else f' with comparison = "{comparison}"')
             + ")"
         )
-    wanted: dict[str, set[str] | None] = {}  # grid -> its settings to run (None: all of them)
+    asked: dict[str, set[str]] = {}  # grid -> the settings named with it (every one is checked below)
+    whole: set[str] = set()  # grids named alone: all their settings run
     for item in only or []:
-        name, _, setting = item.partition(":")
+        name, colon, setting = item.partition(":")
         if name not in grids:
             raise ConfigError(f"--only {item!r}: unknown grid for env {env!r}; allowed: {', '.join(grids)}")
-        if not setting:
-            wanted[name] = None
-        elif wanted.get(name, set()) is not None:
-            wanted.setdefault(name, set()).add(setting)  # type: ignore[union-attr]
+        if colon and not setting:
+            raise ConfigError(f"--only {item!r}: no setting after ':'; give GRID or GRID:SETTING")
+        if setting:
+            asked.setdefault(name, set()).add(setting)
+        else:
+            whole.add(name)
     if seeds is not None and seeds < 1:
         raise ConfigError(f"--seeds {seeds}: must be >= 1")
     seed_list = tuple(range(seeds)) if seeds is not None else exp.seeds
     children = []
     for name, grid in grids.items():
-        if only and name not in wanted:
+        if only and name not in whole | set(asked):
             continue
         source = f"{exp.source}: [{env}.grids.{name}] "
         mine = []
@@ -284,15 +287,15 @@ def expand(
                 except ConfigError as exc:
                     text = str(exc)
                     raise ConfigError(text if text.startswith(str(exp.source)) else source + text) from None
-        settings = wanted.get(name)
-        if settings is not None:
-            known = list(dict.fromkeys(cfg.setting for _, cfg in mine))
-            missing = sorted(settings - set(known))
-            if missing:
-                raise ConfigError(
-                    f"--only {name + ':' + missing[0]!r}: grid {name!r} has no setting {missing[0]!r}; "
-                    f"allowed: {', '.join(known)}"
-                )
+        settings = asked.get(name, set())
+        known = list(dict.fromkeys(cfg.setting for _, cfg in mine))
+        missing = sorted(settings - set(known))
+        if missing:
+            raise ConfigError(
+                f"--only {name + ':' + missing[0]!r}: grid {name!r} has no setting {missing[0]!r}; "
+                f"allowed: {', '.join(known)}"
+            )
+        if settings and name not in whole:
             mine = [(n, cfg) for n, cfg in mine if cfg.setting in settings]
         children.extend(mine)
     return children

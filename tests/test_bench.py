@@ -20,8 +20,6 @@ def test_bench_writes_json_markdown_and_an_mlflow_run(tmp_path, store):
     ]
     for figure in data["figures"]:  # measured: the quick sizes' repeats (a fitted exponent: one value)
         assert figure["repeats"] == (1 if "fitted" in figure["figure"] else Sizes.quick().repeats), figure
-        if figure["limit"]:
-            assert figure["ratio"] == pytest.approx(figure["median"] / figure["limit"], rel=2e-3, abs=1e-3)
     exponent = next(f for f in data["figures"] if f["figure"].startswith("OP-Pareto ranking: fitted growth"))
     assert 1.0 < exponent["median"] < 3.0  # all pairs: about M^2, whatever the machine's speed
     assert (

@@ -100,6 +100,10 @@ def test_only_picks_whole_grids_or_single_settings():
     assert len(expand("delivery", "quick", 1, ["main:gamma0.9", "main"], EXPERIMENTS)) == 3
     with pytest.raises(ConfigError, match="grid 'fixed' has no setting 'w0.6-0.4'; allowed: w0.9-0.1, w0.7-0.3"):
         expand("delivery", "quick", 1, ["fixed:w0.6-0.4"], EXPERIMENTS)
+    with pytest.raises(ConfigError, match="grid 'main' has no setting 'nope'"):  # named with its grid too
+        expand("delivery", "quick", 1, ["main:nope", "main"], EXPERIMENTS)
+    with pytest.raises(ConfigError, match="--only 'main:': no setting after ':'"):
+        expand("delivery", "quick", 1, ["main:"], EXPERIMENTS)
 
 
 def test_experiments_file_errors_name_the_file_and_line(tmp_path):

@@ -414,7 +414,8 @@ def test_an_engine_that_fails_to_start_is_exit_1_with_its_message_and_writes_not
         "    def init(self):\n        raise ViZDoomErrorException('Could not initialize SDL video: no display')\n"
     )
     store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
-    result = oprl_cli("train", "--env", "doom", "--tracking-uri", store, env={"PYTHONPATH": str(shadow.parent)})
+    env = {"PYTHONPATH": str(shadow.parent), "OPRL_CACHE": str(tmp_path / "cache")}
+    result = oprl_cli("train", "--env", "doom", "--tracking-uri", store, env=env)
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
     (line,) = result.stderr.strip().splitlines()
     assert line == (

@@ -128,3 +128,29 @@ def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
     readme = out / "README.md"
     readme.write_text("\n".join(lines) + "\n")
     return [*files, readme]
+
+
+def without_missing(frame: pd.DataFrame) -> pd.DataFrame:
+    """The rows of a table without the settings that have no finished run yet (`seeds` "0/N", or 0 in the
+    ablation table), for the screen: the files keep every row."""
+    if "seeds" not in frame.columns:
+        return frame
+    seeds = frame["seeds"].astype(str)
+    return frame[~(seeds.str.startswith("0/") | (seeds == "0"))]
+
+
+def budget_line(env: str, budget: str, experiments: Path | None) -> str:
+    """What the budget of a table was, in env steps, against the paper's (read from the experiments file,
+    without building the env)."""
+    from oprl_cli.config import RunConfig
+    from oprl_cli.experiments import _env_experiments
+
+    exp = _env_experiments(env, experiments)
+
+    def steps(name: str) -> int:
+        return int(exp.budgets[name].get("total_steps", exp.defaults.get("total_steps", RunConfig().total_steps)))
+
+    line = f"budget {budget}: {steps(budget):,} env steps per run, each row the greedy evaluation at its end"
+    if budget != "paper" and "paper" in exp.budgets:
+        line += f"; the paper budget is {steps('paper'):,} (--budget paper)"
+    return line
