@@ -45,6 +45,13 @@ _NOTES = {
 }
 
 
+def store_runs_view(tracker: Any, env: str) -> None:
+    """Store the runs view the printed link opens (Tracker.share_view) for `env`'s experiment, with every
+    sweep run in it expanded: what a sweep does at its start and `make browser-check` on an older store."""
+    sweeps = [r.info.run_id for r in tracker.search_runs(experiment_name(env)) if r.data.tags.get("sweep")]
+    tracker.share_view(experiment_name(env), list(probe(env).objective_names), sweeps)
+
+
 def experiment_note(env: str) -> str:
     """The description MLflow's UI shows on the experiment page of `env`'s runs."""
     what = _NOTES.get(

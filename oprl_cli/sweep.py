@@ -27,8 +27,14 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from oprl_cli.config import ConfigError, RunConfig, from_toml
-from oprl_cli.registry import probe
-from oprl_cli.runner import PopulationRun, execute_population, experiment_name, experiment_note, resumable
+from oprl_cli.runner import (
+    PopulationRun,
+    execute_population,
+    experiment_name,
+    experiment_note,
+    resumable,
+    store_runs_view,
+)
 from oprl_cli.tracking import Tracker, is_remote
 from oprl_cli.trainer import population_key
 
@@ -562,8 +568,7 @@ def run_sweep(
         },
         note=experiment_note(env),
     )
-    sweeps = [r.info.run_id for r in tracker.search_runs(experiment_name(env)) if r.data.tags.get("sweep")]
-    tracker.share_view(experiment_name(env), list(probe(env).objective_names), sweeps)
+    store_runs_view(tracker, env)
     results: list[ChildResult] = []
     members: list[tuple[RunConfig, dict[str, Any]]] = []
     for child in children:

@@ -77,7 +77,7 @@ def render(url: str, screenshot: Path | None = None, budget_ms: int = 30_000) ->
 def check(uri: str, env: str, screenshot: Path | None) -> list[str]:
     """Serve `uri`, open the printed runs-view link of `env`, return what is missing (empty: the check passes)."""
     from oprl_cli.registry import probe
-    from oprl_cli.runner import experiment_name
+    from oprl_cli.runner import experiment_name, store_runs_view
     from oprl_cli.tables.report import latest_sweep
     from oprl_cli.tracking import Tracker, runs_view
 
@@ -91,8 +91,7 @@ def check(uri: str, env: str, screenshot: Path | None) -> list[str]:
     main = probe(env).objective_names[0]
     if not tracker.has_view(experiment_id):  # a store older than the view: store it as a sweep would
         print("the experiment has no oprl runs view yet (made before it existed); storing it")
-        sweeps = [r.info.run_id for r in runs if r.data.tags.get("sweep")]
-        tracker.share_view(experiment_name(env), list(probe(env).objective_names), sweeps)
+        store_runs_view(tracker, env)
     port = _free_port()
     url = runs_view(uri, experiment_id).replace("http://127.0.0.1:5000", f"http://127.0.0.1:{port}")
     proc = serve(uri, port)
