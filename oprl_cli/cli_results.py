@@ -176,3 +176,37 @@ def export(
         markup=False,
         soft_wrap=True,
     )
+
+
+@app.command()
+def clauses(
+    buffer: Annotated[Path, typer.Argument(help="An OP-RL buffer saved by --from-checkpoint (.npz).")],
+    env: Annotated[str, typer.Option(help="The env the buffer's run trained on.")] = "delivery",
+    from_checkpoint: Annotated[
+        Path | None, typer.Option(help="First save BUFFER from this checkpoint of an OP-RL run (ckpt-*.pt).")
+    ] = None,
+    seeds: Annotated[int, typer.Option(min=1, help="Fresh weight nets per clause setting.")] = 3,
+    out: Annotated[Path | None, typer.Option(help="Also write the table as markdown.")] = None,
+) -> None:
+    """Refit OP-RL's weight net on one saved buffer with both OP-Pareto clauses, the absolute one only and
+    the Pareto-only one only: which clause moves which weight (the controlled test of `balance/probe.py`).
+
+    Example: oprl clauses results/delivery/buffers/all-fixes-s0.npz --out results/delivery/clauses.md
+    """
+    from oprl_cli.balance.probe import refit_by_clause, save_buffer
+
+    try:
+        if from_checkpoint is not None:
+            buffer.parent.mkdir(parents=True, exist_ok=True)
+            steps = save_buffer(from_checkpoint, buffer)
+            console.print(f"saved the buffer of {from_checkpoint} (env step {steps:,}) to {buffer}", markup=False)
+        frame = refit_by_clause(buffer, env, seeds)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    frame = frame.round(3)
+    title = f"weights refitted on {buffer} by clause, at the rewarded steps per bin of the env's state feature"
+    console.print(rich_table(title, frame))
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(f"# {title}\n\n`oprl clauses {buffer} --seeds {seeds}`\n\n{frame.to_markdown(index=False)}\n")
+        console.print(f"wrote {out}", markup=False)

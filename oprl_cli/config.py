@@ -57,6 +57,8 @@ def known_env(env: str) -> bool:
 
 LEARNER_NAMES = ("dqn", "a2c")
 CNNS = ("small", "nature")
+CLAUSES = ("op-pareto", "absolute", "pareto-only")
+"""`scheme.oprl.clauses`: which clauses of OP-Pareto (Definition 2) order the pairs WeightUpdate fits."""
 
 
 def _require(ok: bool, path: str, message: str) -> None:
@@ -264,11 +266,21 @@ class OPRLConfig:
     holdout: float = 0.0
     """Share of the ordered pairs held out to stop each WeightUpdate early once their loss stops
     improving (0: always `weight_updates` steps)."""
+    clauses: str = "op-pareto"
+    """Which strictly ordered pairs WeightUpdate fits: "op-pareto" (both clauses of Definition 2, the
+    paper), "absolute" (only pairs with a larger main return) or "pareto-only" (only pairs tied on the
+    main return that Pareto dominance orders). Not in the paper: the two one-clause settings are the
+    controlled test of which clause moves which weight (`balancer/contrast_*` metrics)."""
 
     def validate(self, path: str) -> None:
         _require(0 <= self.label_noise < 1, f"{path}.label_noise", f"must be in [0, 1), got {self.label_noise}")
         _require(self.weight_decay >= 0, f"{path}.weight_decay", f"must be >= 0, got {self.weight_decay}")
         _require(0 <= self.holdout < 1, f"{path}.holdout", f"must be in [0, 1), got {self.holdout}")
+        _require(
+            self.clauses in CLAUSES,
+            f"{path}.clauses",
+            f"unknown clauses {self.clauses!r}; allowed: {', '.join(CLAUSES)}",
+        )
         _require(
             self.initial_main_weight == 0 or 0 < self.initial_main_weight < 1,
             f"{path}.initial_main_weight",

@@ -184,3 +184,93 @@ def test_the_balancer_alone_recovers_charging_at_low_battery_from_scripted_traje
     # the diagnostics name the clauses and the weights by battery bin
     assert metrics["balancer/pairs_absolute"] > metrics["balancer/pairs_pareto_only"] > 0
     assert metrics["balancer/w_charges/battery_0-5"] > metrics["balancer/w_charges/battery_15-20"]
+
+
+def _rows(*cells: tuple[float, float, float]) -> Trajectory:
+    """A trajectory of rewarding rows only: (battery, delivered, charged) per row."""
+    obs = np.array([[0.0, battery, 9.0, 0.0] for battery, _, _ in cells], np.float32)
+    rewards = np.array([[d, c] for _, d, c in cells], np.float32)
+    return Trajectory(obs, np.zeros(len(cells), np.int64), rewards)
+
+
+# Every trajectory delivers at battery 12 and charges once at battery 3 (the charge it needs); TIED ones
+# deliver as many and add a surplus charge at full battery; DIED ones deliver less and never charge.
+NEEDED = [(12.0, 1, 0), (12.0, 1, 0), (3.0, 0, 1)]
+TIED = [*NEEDED, (19.0, 0, 1)]
+DIED = [(12.0, 1, 0)]
+
+
+def test_contrasts_count_what_the_better_trajectory_collects_per_clause_and_bin():
+    """Known answer: with 2 NEEDED, 1 TIED, 1 DIED trajectories the ordered pairs are TIED > NEEDED (x2,
+    Pareto only) and NEEDED/TIED > DIED (x3, absolute); the contrast is the mean extra reward per bin."""
+    from oprl_cli.balance import diagnostics
+
+    buf = TrajectoryBuffer(4)
+    for cells in (NEEDED, NEEDED, TIED, DIED):
+        buf.add(_rows(*cells))
+    packed = buf.pack()
+    feature = diagnostics.state_feature("battery", DELIVERY.feature_names, DELIVERY.observation_space)
+    out = diagnostics.contrasts(
+        buf.return_matrix(), buf.ordered_pairs(), packed.rewards.numpy(), packed.offsets,
+        packed.obs[:, 1].numpy(), feature, DELIVERY.objective_names,
+    )  # fmt: skip
+    assert out == {
+        "balancer/contrast_deliveries/absolute/battery_10-15": 1.0,  # 2 deliveries against 1
+        "balancer/contrast_charges/absolute/battery_0-5": 1.0,  # the needed charge, which DIED lacks
+        "balancer/contrast_charges/absolute/battery_15-20": pytest.approx(1 / 3),  # TIED > DIED only
+        "balancer/contrast_deliveries/pareto_only/battery_10-15": 0.0,
+        "balancer/contrast_charges/pareto_only/battery_0-5": 0.0,  # cancels: both charge at battery 3
+        "balancer/contrast_charges/pareto_only/battery_15-20": 1.0,  # the surplus charge
+    }
+
+
+@pytest.mark.parametrize("clauses", ["op-pareto", "absolute", "pareto-only"])
+def test_clauses_choose_the_pairs_the_weight_net_fits(clauses):
+    """On a buffer of NEEDED and TIED trajectories every ordered pair is Pareto-only: the one-clause
+    setting "absolute" fits nothing (the net stays as initialised), the others learn to weight the surplus
+    charge at full battery up — the Pareto clause rewards charges that cost no delivery."""
+    torch.manual_seed(0)
+    cfg = OPRLConfig(capacity=20, retain=10, weight_updates=100, clauses=clauses)
+    scheme = make_scheme(SchemeConfig(name="oprl", oprl=cfg), DELIVERY, np.random.default_rng(0))
+    for i in range(cfg.capacity):
+        scheme.observe_episode(_rows(*(TIED if i % 2 else NEEDED)))
+    full_battery = (obs_with_battery(19), torch.zeros(1, dtype=torch.long))
+    before = scheme.weights(*full_battery)[0, 1].item()
+    metrics = scheme.update()
+    after = scheme.weights(*full_battery)[0, 1].item()
+    assert metrics["balancer/pairs_pareto_only"] == 100 and metrics["balancer/pairs_absolute"] == 0
+    if clauses == "absolute":
+        assert "balancer/loss" not in metrics and after == pytest.approx(before)
+    else:
+        assert metrics["balancer/loss"] > 0 and after > 0.9 > before
+
+
+def test_probe_refits_a_saved_buffer_under_each_clause(tmp_path):
+    """`balance.probe`: a buffer saved from a checkpoint comes back whole, and refitting it under each
+    clause fits that clause's pairs only; a file that is not a checkpoint is one ConfigError."""
+    from oprl_cli.balance import probe
+    from oprl_cli.config import ConfigError
+
+    buf = TrajectoryBuffer(8)
+    for cells in (NEEDED, NEEDED, TIED, TIED, DIED, DIED):
+        buf.add(_rows(*cells))
+    torch.save({"format": 2, "env_steps": 1234, "scheme": {"buffer": buf.state_dict()}}, tmp_path / "ckpt.pt")
+    assert probe.save_buffer(tmp_path / "ckpt.pt", tmp_path / "buffer.npz") == 1234
+    back = probe.load_buffer(tmp_path / "buffer.npz")
+    assert np.array_equal(back.return_matrix(), buf.return_matrix())
+    assert all(
+        np.array_equal(a, b) for ra, rb in zip(back.rows, buf.rows, strict=True) for a, b in zip(ra, rb, strict=True)
+    )
+
+    torch.manual_seed(0)
+    table = probe.refit_by_clause(tmp_path / "buffer.npz", "delivery", seeds=1, cfg=OPRLConfig(weight_updates=100))
+    fitted = dict(zip(table["clauses"], table["pairs fitted"], strict=True))
+    assert fitted == {"op-pareto": 4 + 8, "absolute": 8, "pareto-only": 4}  # 2x2 TIED > NEEDED; 4x2 > DIED
+    pareto_only = table.set_index("clauses").loc["pareto-only"]
+    assert pareto_only["w_charges 15-20"] > 0.9
+
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="bad.pt: not an OP-RL checkpoint"):
+        probe.save_buffer(tmp_path / "bad.pt", tmp_path / "x.npz")
+    with pytest.raises(ConfigError, match="x.npz: not a saved OP-RL buffer"):
+        probe.load_buffer(tmp_path / "x.npz")

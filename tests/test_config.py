@@ -60,6 +60,10 @@ def test_parse_set(item, expected):
         ({"delivery.station": [7, 7]}, "every cell must lie on the 5x5 grid"),
         ({"dqn.learning_rate": float("inf")}, "dqn.learning_rate: must be a finite number, got inf"),
         ({"scheme.oprl.label_noise": float("nan")}, "scheme.oprl.label_noise: must be a finite number, got nan"),
+        (
+            {"scheme.oprl.clauses": "both"},
+            "scheme.oprl.clauses: unknown clauses 'both'; allowed: op-pareto, absolute, pareto-only",
+        ),
     ],
 )
 def test_bad_values_are_named(overrides, message):

@@ -6,6 +6,11 @@ balancing or collapsing to the main objective over training.
 - `logit_gap_max` / `logit_gap_mean`: max minus min of the weight net's pre-softmax outputs at the
   buffer's rewarding steps. Past a gap of ~20 the softmax saturates and its gradient vanishes, so a net
   that got there cannot move again.
+- `contrast_<objective>/<clause>/<feature>_<lo>-<hi>`: over the pairs one clause orders, the mean of
+  (reward of that objective collected in that bin by the better trajectory) minus (by the worse). It is
+  the direction eq. (9) pulls the weight there: at a fit's start every pair pulls alike and the gradient
+  on w_i at a state is minus this sum, so a positive contrast raises w_i in that bin. A reward both
+  trajectories collect alike (a charge every trajectory needs) cancels and leaves its weight unlearned.
 - `w_<objective>/<feature>_<lo>-<hi>`: the mean learned weight of each objective at the buffer's steps
   where that objective was rewarded, binned by the env's state feature (battery on charging & delivery,
   health on Doom; the paper's Table II and Fig. 10 read the same quantity off one greedy episode).
@@ -18,6 +23,9 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from gymnasium import spaces
+
+from oprl_cli.balance.buffer import Packed
+from oprl_cli.balance.op_pareto import by_absolute_clause
 
 BINS = 4
 
@@ -44,7 +52,7 @@ def state_feature(name: str | None, feature_names: tuple[str, ...], space: space
 
 def pair_clauses(returns: np.ndarray, pairs: np.ndarray) -> dict[str, float]:
     """Ordered pairs (better, worse) counted by the clause that orders them."""
-    absolute = returns[pairs[:, 0], 0] > returns[pairs[:, 1], 0] if len(pairs) else np.zeros(0, bool)
+    absolute = by_absolute_clause(returns, pairs)
     return {"balancer/pairs_absolute": float(absolute.sum()), "balancer/pairs_pareto_only": float((~absolute).sum())}
 
 
@@ -56,18 +64,76 @@ def logit_gaps(logits: torch.Tensor) -> dict[str, float]:
     return {"balancer/logit_gap_max": float(gap.max()), "balancer/logit_gap_mean": float(gap.mean())}
 
 
+def _bins(values: np.ndarray, feature: StateFeature) -> np.ndarray:
+    return np.clip(np.digitize(values, feature.edges[1:-1]), 0, BINS - 1)
+
+
+def _bin_name(feature: StateFeature, b: int) -> str:
+    return f"{feature.name}_{feature.edges[b]:g}-{feature.edges[b + 1]:g}"
+
+
+def contrasts(
+    returns: np.ndarray,
+    pairs: np.ndarray,
+    rewards: np.ndarray,
+    offsets: np.ndarray,
+    values: np.ndarray,
+    feature: StateFeature,
+    names: tuple[str, ...],
+) -> dict[str, float]:
+    """Per clause, objective and bin of the state feature: the better minus the worse trajectory's reward
+    there, averaged over the clause's ordered pairs. `rewards`/`values` are the buffer's rows, trajectory
+    i's at offsets[i]:offsets[i+1]; bins where the objective is never rewarded are left out."""
+    n, bins = len(returns), _bins(values, feature)
+    owner = np.repeat(np.arange(n), np.diff(offsets))
+    collected = np.zeros((n, len(names), BINS))  # [trajectory, objective, bin]
+    for i in range(len(names)):
+        np.add.at(collected[:, i], (owner, bins), rewards[:, i])
+    absolute = by_absolute_clause(returns, pairs)
+    out = {}
+    for clause, rows in (("absolute", absolute), ("pareto_only", ~absolute)):
+        if not rows.any():
+            continue
+        diff = (collected[pairs[rows, 0]] - collected[pairs[rows, 1]]).mean(0)
+        for i, objective in enumerate(names):
+            for b in range(BINS):
+                if np.any((rewards[:, i] != 0) & (bins == b)):
+                    out[f"balancer/contrast_{objective}/{clause}/{_bin_name(feature, b)}"] = float(diff[i, b])
+    return out
+
+
 def weights_by_state(
     weights: np.ndarray, rewards: np.ndarray, values: np.ndarray, feature: StateFeature, names: tuple[str, ...]
 ) -> dict[str, float]:
     """Mean w_i over the steps where objective i was rewarded, per bin of the state feature (empty bins
     are left out)."""
-    bins = np.clip(np.digitize(values, feature.edges[1:-1]), 0, BINS - 1)
+    bins = _bins(values, feature)
     out = {}
     for i, objective in enumerate(names):
         rewarded = rewards[:, i] != 0
         for b in range(BINS):
             rows = rewarded & (bins == b)
             if rows.any():
-                lo, hi = feature.edges[b], feature.edges[b + 1]
-                out[f"balancer/w_{objective}/{feature.name}_{lo:g}-{hi:g}"] = float(weights[rows, i].mean())
+                out[f"balancer/w_{objective}/{_bin_name(feature, b)}"] = float(weights[rows, i].mean())
+    return out
+
+
+def of_fit(
+    logits: torch.Tensor,
+    packed: Packed,
+    returns: np.ndarray,
+    pairs: np.ndarray,
+    feature: StateFeature | None,
+    names: tuple[str, ...],
+) -> dict[str, float]:
+    """The `balancer/` metrics of one fitted net: its logit gaps over the buffer's rewarding rows and,
+    when the env names a state feature, the weights by bin and each clause's contrasts."""
+    out = logit_gaps(logits)
+    if feature is not None:
+        vec = packed.obs["features"] if isinstance(packed.obs, dict) else packed.obs
+        values = vec[:, feature.index].numpy()
+        weights = torch.softmax(logits, -1).numpy()
+        rewards = packed.rewards.numpy()
+        out.update(weights_by_state(weights, rewards, values, feature, names))
+        out.update(contrasts(returns, pairs, rewards, packed.offsets, values, feature, names))
     return out

@@ -40,6 +40,14 @@ def dominance_matrix(returns: np.ndarray) -> np.ndarray:
     return (returns[:, None, 0] > returns[None, :, 0]) | pareto
 
 
+def by_absolute_clause(returns: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """For [P, 2] strictly ordered pairs (better, worse): True where the absolute clause orders the pair
+    (a larger main return), False where only Pareto dominance does (main returns tied)."""
+    if not len(pairs):
+        return np.zeros(0, dtype=bool)
+    return returns[pairs[:, 0], 0] > returns[pairs[:, 1], 0]
+
+
 def front_ranks(dominance: np.ndarray) -> np.ndarray:
     """Non-dominated sorting: rank 0 for trajectories no one dominates, rank 1 once those are
     removed, and so on (NSGA-II fronts under OP-Pareto)."""

@@ -23,6 +23,7 @@ from oprl_cli import obs as obs_util
 from oprl_cli.balance import diagnostics
 from oprl_cli.balance.base import RewardScheme, Trajectory
 from oprl_cli.balance.buffer import Packed, TrajectoryBuffer
+from oprl_cli.balance.op_pareto import by_absolute_clause
 from oprl_cli.balance.preference import fit
 from oprl_cli.balance.weight_net import WeightNet
 from oprl_cli.config import OPRLConfig
@@ -94,9 +95,10 @@ class OPRL(RewardScheme):
             self.net.load_state_dict(self._new_net().state_dict())
             self.optimizer = self._new_optimizer()
         metrics: dict[str, float] = {}
-        if len(pairs):  # no strictly ordered pair, no loss (rather than a NaN that would read as divergence)
+        fitted = self._fitted_pairs(returns, pairs)
+        if len(fitted):  # no strictly ordered pair, no loss (rather than a NaN that would read as divergence)
             metrics.update(
-                fit(lambda ids: self.learned_returns(packed, ids), self.optimizer, pairs, self.cfg, self.rng)
+                fit(lambda ids: self.learned_returns(packed, ids), self.optimizer, fitted, self.cfg, self.rng)
             )
         n = len(returns)
         metrics.update(
@@ -107,7 +109,7 @@ class OPRL(RewardScheme):
                 "balancer/buffer_best_main": float(returns[:, 0].max()),
                 "balancer/buffer_mean_main": float(returns[:, 0].mean()),
                 **diagnostics.pair_clauses(returns, pairs),
-                **self._weight_diagnostics(packed),
+                **self._weight_diagnostics(packed, returns, pairs),
             }
         )
         self.buffer.retain(self.cfg.retain)
@@ -117,20 +119,22 @@ class OPRL(RewardScheme):
         metrics["perf/balancer_seconds"] = time.perf_counter() - t0
         return metrics
 
-    def _weight_diagnostics(self, packed: Packed) -> dict[str, float]:
-        """Logit gaps and, per state bin, the weights at the buffer's rewarding steps (`diagnostics`)."""
+    def _fitted_pairs(self, returns: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+        """The ordered pairs WeightUpdate fits: all of them, or one clause's (`clauses`). The diagnostics
+        and `pair_accuracy` always read all of them."""
+        if self.cfg.clauses == "op-pareto":
+            return pairs
+        absolute = by_absolute_clause(returns, pairs)
+        return pairs[absolute if self.cfg.clauses == "absolute" else ~absolute]
+
+    def _weight_diagnostics(self, packed: Packed, returns: np.ndarray, pairs: np.ndarray) -> dict[str, float]:
+        """Logit gaps and, per state bin, the weights at the buffer's rewarding steps and each clause's
+        contrasts (`diagnostics`)."""
         if not len(packed.actions):
             return {}
         with torch.no_grad():
             logits = self.net.logits(packed.obs, packed.actions)
-        out = diagnostics.logit_gaps(logits)
-        if self.feature is not None:
-            vec = packed.obs["features"] if isinstance(packed.obs, dict) else packed.obs
-            values = vec[:, self.feature.index].numpy()
-            weights = torch.softmax(logits, -1).numpy()
-            names = self.info.objective_names
-            out.update(diagnostics.weights_by_state(weights, packed.rewards.numpy(), values, self.feature, names))
-        return out
+        return diagnostics.of_fit(logits, packed, returns, pairs, self.feature, self.info.objective_names)
 
     def pair_accuracy(self, packed: Packed, pairs: np.ndarray) -> float:
         """Share of strictly ordered buffer pairs whose order the learned returns reproduce."""

@@ -1,0 +1,93 @@
+"""A controlled test of which OP-Pareto clause moves which weight, apart from the RL loop.
+
+One run's trajectory buffer (the M trajectories WeightUpdate fitted, saved from its checkpoint) is fitted
+again from fresh nets: with every strictly ordered pair (Definition 2, the paper), with the absolute
+clause's pairs only (a larger main return) and with the Pareto-only clause's (main returns tied), a few
+torch seeds each. The weights learned at the rewarded steps, by bin of the env's state feature, show what
+each clause alone asks of the net; the buffer's `balancer/contrast_*` metrics say why (`diagnostics`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from oprl_cli.balance.buffer import TrajectoryBuffer
+from oprl_cli.balance.op_pareto import by_absolute_clause
+from oprl_cli.config import CLAUSES, ConfigError, OPRLConfig
+
+
+def save_buffer(checkpoint: Path, out: Path) -> int:
+    """Write the OP-RL buffer held by `checkpoint` (a run's ckpt-*.pt) to `out` (.npz, a few hundred kB);
+    returns its env steps. The buffer's layout is the same in checkpoint formats 1 and 2."""
+    try:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        buf = state["scheme"]["buffer"]
+    except Exception as exc:
+        raise ConfigError(f"{checkpoint}: not an OP-RL checkpoint ({type(exc).__name__}: {exc})") from None
+    obs, actions, rewards = (np.concatenate([row[k] for row in buf["rows"]]) for k in range(3))
+    offsets = np.concatenate([[0], np.cumsum([len(row[1]) for row in buf["rows"]])])
+    np.savez_compressed(
+        out, returns=np.stack(buf["returns"]), obs=obs, actions=actions, rewards=rewards, offsets=offsets,
+        env_steps=state["env_steps"],
+    )  # fmt: skip
+    return int(state["env_steps"])
+
+
+def load_buffer(path: Path) -> TrajectoryBuffer:
+    """A full buffer (capacity = its size) from `save_buffer`'s file."""
+    try:
+        data = np.load(path)
+        offsets = data["offsets"]
+        rows = [
+            tuple(data[k][offsets[i] : offsets[i + 1]] for k in ("obs", "actions", "rewards"))
+            for i in range(len(offsets) - 1)
+        ]
+        returns = list(data["returns"].astype(np.float64))
+    except (OSError, KeyError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a saved OP-RL buffer ({exc})") from None
+    buffer = TrajectoryBuffer(len(returns))
+    buffer.load_state_dict({"returns": returns, "rows": rows, "born": list(range(len(returns))), "count": len(returns)})
+    return buffer
+
+
+def refit_by_clause(path: Path, env: str, seeds: int = 3, cfg: OPRLConfig | None = None) -> pd.DataFrame:
+    """One row per (clauses, torch seed): the pairs fitted, the weights by state bin after one WeightUpdate
+    of a fresh net on the buffer saved at `path`, the largest logit gap, and the share of ALL ordered pairs
+    the fit reproduces."""
+    from oprl_cli.balance.oprl import OPRL
+    from oprl_cli.registry import probe
+
+    info, base = probe(env), cfg or OPRLConfig()
+    buffer = load_buffer(path)
+    pairs, returns = buffer.ordered_pairs(), buffer.return_matrix()
+    absolute = by_absolute_clause(returns, pairs)
+    rows = []
+    for clauses in CLAUSES:
+        for seed in range(seeds):
+            torch.manual_seed(seed)
+            scheme = OPRL(dataclasses.replace(base, clauses=clauses), info, np.random.default_rng(seed))
+            scheme.buffer = load_buffer(path)  # a fresh copy: update() retains its top K afterwards
+            metrics = scheme.update()
+            fitted = {"op-pareto": len(pairs), "absolute": int(absolute.sum()), "pareto-only": int((~absolute).sum())}
+            prefix = f"/{scheme.feature.name}_" if scheme.feature else "/"
+            weights = {  # balancer/w_charges/battery_0-5 -> w_charges 0-5
+                k.removeprefix("balancer/").replace(prefix, " "): v
+                for k, v in metrics.items()
+                if k.startswith("balancer/w_")
+            }
+            rows.append(
+                {
+                    "clauses": clauses,
+                    "seed": seed,
+                    "pairs fitted": fitted[clauses],
+                    **weights,
+                    "logit gap max": metrics.get("balancer/logit_gap_max", float("nan")),
+                    "pair accuracy": metrics["balancer/pair_accuracy"],
+                }
+            )
+    return pd.DataFrame(rows)
