@@ -97,3 +97,45 @@ def plot_balancer(tracker: Tracker, cells: list[Cell], path: Path, objective: st
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return ", ".join(label for label, _ in runs)
+
+
+def plot_contrasts(tracker: Tracker, cells: list[Cell], path: Path, objective: str, feature: str) -> str | None:
+    """Per cell whose seed-0 run logged them (one row each), the `balancer/contrast_<objective>/<clause>/`
+    metrics over env steps, one line per bin of `feature`: where each clause of OP-Pareto pulls the weight
+    of `objective` (above 0: up). None when no run has them (runs made before the metric existed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    clauses = ("absolute", "pareto_only")
+    rows = []
+    for cell in cells:
+        if not len(cell.runs):
+            continue
+        run_id = cell.runs.sort_values("seed").iloc[0]["run_id"]
+        keys = [k for k in tracker.metric_keys(run_id) if k.startswith(f"balancer/contrast_{objective}/")]
+        if keys:
+            rows.append((cell.grid, run_id, keys))
+    if not rows:
+        return None
+    fig, axes = plt.subplots(len(rows), 2, figsize=(11, 3.2 * len(rows)), squeeze=False)
+    for (label, run_id, keys), row in zip(rows, axes, strict=True):
+        for clause, ax in zip(clauses, row, strict=True):
+            prefix = f"balancer/contrast_{objective}/{clause}/{feature}_"
+            for key in sorted(
+                (k for k in keys if k.startswith(prefix)), key=lambda k: float(k[len(prefix) :].split("-")[0])
+            ):
+                history = np.asarray(tracker.metric_history(run_id, key)).reshape(-1, 2)
+                ax.plot(*history.T, label=f"{feature} {key[len(prefix) :]}")
+            ax.axhline(0, color="grey", lw=0.6)
+            ax.set(
+                title=f"{label}: {clause.replace('_', '-')} pairs",
+                xlabel="env steps",
+                ylabel=f"contrast of {objective}",
+            )
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return ", ".join(label for label, _, _ in rows)

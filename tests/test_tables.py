@@ -69,7 +69,7 @@ def test_tables_structure_paper_columns_and_provenance(swept):
     link = f"- oprl / M12-K6 (1 runs): [compare](http://127.0.0.1:5000/#/compare-runs?runs=%5B%22{oprl_run}%22%5D"
     assert link in readme and readme.count("[compare](") == 15  # one per setting of the 15 children
     assert {f.name for f in files} == {"table1.csv", "table2.csv", "baselines.csv", "README.md"}
-    for fig in ("fig6a.png", "fig6b.png", "fig7.png", "balancer.png"):
+    for fig in ("fig6a.png", "fig6b.png", "fig7.png", "balancer.png", "clauses.png"):
         assert (tmp / "results" / "delivery" / fig).stat().st_size > 10_000
 
 
@@ -105,7 +105,7 @@ def test_table_cli_writes_results_in_each_format(swept, tmp_path):
         )
         assert result.exit_code == 0, result.output
         assert (tmp_path / "delivery" / f"table1.{ext}").exists()
-    assert "Table I" in result.output and "Table II" in result.output and "wrote 4 files and 4 figures" in result.output
+    assert "Table I" in result.output and "Table II" in result.output and "wrote 4 files and 5 figures" in result.output
     words = " ".join(result.output.split())
     assert "budget tiny: 400 env steps per run" in words and "the paper budget is 400,000 (--budget paper)" in words
     assert "exact optimum (DP)" in (tmp_path / "delivery" / "table1.tex").read_text()
@@ -129,14 +129,18 @@ def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure
         "refit",
         "all-but-refit",
         "all-fixes",
+        "absolute-clause",
+        "pareto-only-clause",
     ]
     # all-fixes is the baselines' OP-RL grid: its run is the one the baseline sweep made
-    assert table["seeds"].tolist() == [1, 0, 0, 0, 0, 0, 1]
+    assert table["seeds"].tolist() == [1, 0, 0, 0, 0, 0, 1, 0, 0]
     assert (
         table.loc["before-fixes", "largest logit gap"] != MISSING and table.loc["policy-waits", "deliveries"] == MISSING
     )
     assert "missing run: delivery__oprl__M12-K6__s0 (ablation grid tight-bounds)" in ts.notes
     assert (tmp_path / "balancer.png").stat().st_size > 10_000 and "before-fixes" in ts.figures["balancer.png"]
+    # both runs logged each clause's contrasts: one row of the clauses figure each
+    assert (tmp_path / "clauses.png").stat().st_size > 10_000 and ts.figures["clauses.png"].count("before-fixes") == 1
 
 
 def test_an_archive_of_the_store_gives_the_same_tables_and_answers_its_reads(swept, tmp_path):

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from oprl_cli import paper
-from oprl_cli.ablation import ablation_table, plot_balancer
+from oprl_cli.ablation import ablation_table, plot_balancer, plot_contrasts
 from oprl_cli.collect import MISSING, Cell, Collected, collect
 from oprl_cli.config import ConfigError, RunConfig, from_toml
 from oprl_cli.registry import make_env
@@ -255,6 +255,13 @@ def delivery_tables(tracker: Tracker, budget: str, out: Path, experiments: Path 
         "charges",
         "battery",
     )
+    contrasted = plot_contrasts(
+        tracker,
+        col.grid("oprl") + (list(ablation.cells.values()) if ablation else []),
+        out / "clauses.png",
+        "charges",
+        "battery",
+    )
     figures = {
         "fig6a.png": "Fig. 6a: training deliveries per episode, OP-RL vs main-only gammas (mean and 95% bootstrap band over seeds)",
         "fig6b.png": "Fig. 6b: training deliveries per episode, OP-RL vs fixed weights",
@@ -265,6 +272,12 @@ def delivery_tables(tracker: Tracker, budget: str, out: Path, experiments: Path 
         figures["balancer.png"] = (
             "OP-RL's balancer over training (seed 0 of each configuration: " + balanced + "): the Pareto-only share "
             "of the ordered pairs, the largest logit gap, and w_charges at the buffer's charges by battery"
+        )
+    if contrasted:
+        figures["clauses.png"] = (
+            "Where each clause of OP-Pareto pulls w_charges (seed 0 of " + contrasted + "): per WeightUpdate, the "
+            "better minus the worse trajectory's charges per battery bin, averaged over the absolute and the "
+            "Pareto-only pairs (above 0: the fit raises w_charges there)"
         )
     return TableSet("delivery", budget, tables, figures, notes, provenance(tracker, col), links=run_links(tracker, col))
 
