@@ -89,7 +89,7 @@ def probe(env: str) -> EnvInfo:
     """Build `env` once with default settings and read its spaces (ConfigError when it cannot be built)."""
     from oprl_cli.config import RunConfig
 
-    built = _make_checked(RunConfig(env=env))
+    built = make_checked(RunConfig(env=env))
     info = env_info(built)
     built.close()
     return info
@@ -113,7 +113,7 @@ def feature(obs: Any, info: EnvInfo, name: str) -> Any:
     return vec[..., info.feature_names.index(name)]
 
 
-def _make_checked(cfg: RunConfig) -> gym.Env:
+def make_checked(cfg: RunConfig) -> gym.Env:
     """make_env, with every way it can fail turned into one line: a ConfigError for what the user can fix in
     the settings or the install, an EnvStartError for an engine that fails to start."""
     from oprl_cli.config import ConfigError
@@ -145,7 +145,7 @@ def check_config(cfg: RunConfig) -> EnvInfo:
     """Checks that need the environment itself: it builds, and fixed weights match its objectives."""
     from oprl_cli.config import ConfigError
 
-    env = _make_checked(cfg)
+    env = make_checked(cfg)
     info = env_info(env)
     env.close()
     if not isinstance(info.action_space, gym.spaces.Discrete):

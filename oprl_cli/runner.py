@@ -19,7 +19,7 @@ from typing import Any
 from oprl_cli import checkpoint
 from oprl_cli.balance import has_network
 from oprl_cli.config import CheckpointConfig, ConfigError, RunConfig, from_toml
-from oprl_cli.registry import make_env, probe
+from oprl_cli.registry import check_config, make_checked, probe
 from oprl_cli.tracking import PARENT_TAG, PROCESS_DIED, RunHandle, Tracker
 from oprl_cli.trainer import (
     EvalResult,
@@ -163,6 +163,7 @@ def resume_config(tracker: Tracker, run_id: str, env: str | None = None) -> RunC
         raise
     except Exception as exc:
         raise ConfigError(f"--resume {run_id}: the run has no readable config.toml ({type(exc).__name__})") from None
+    check_config(cfg)  # the env builds (or one line: ConfigError, EnvStartError) before the run is reopened
     return cfg
 
 
@@ -360,10 +361,10 @@ def evaluate_run(
     also a GIF of the first episode with the objective counters drawn on it (artifact `eval/episode.gif`)."""
     handle, run = tracker.open_run(run_id)
     cfg = from_toml(tracker.download_text(run_id, "config.toml"))
+    probe = make_checked(cfg)  # an engine that cannot start is one line (EnvStartError) before anything loads
+    modes = probe.metadata.get("render_modes", [])
+    probe.close()
     if record:
-        probe = make_env(cfg)
-        modes = probe.metadata.get("render_modes", [])
-        probe.close()
         if "rgb_array" not in modes:
             raise ConfigError(
                 f"--record: env {cfg.env!r} cannot render frames (render modes: {', '.join(modes) or 'none'})"

@@ -402,8 +402,13 @@ def test_vizdoom_missing_is_one_line_and_writes_nothing(tmp_path):
     assert not (tmp_path / "mlruns").exists()
 
 
-def test_an_engine_that_fails_to_start_is_exit_1_with_its_message_and_writes_nothing(tmp_path):
-    """Not bad input (exit 2) but a failure of the machine: a ViZDoom whose init() raises its own error."""
+@pytest.mark.parametrize("command", ["train", "eval", "resume"])
+def test_an_engine_that_fails_to_start_is_exit_1_with_its_message_and_writes_nothing(tmp_path, command):
+    """Not bad input (exit 2) but a failure of the machine: a ViZDoom whose init() raises its own error, when
+    a run starts, when a finished run is evaluated and when a killed run is resumed (both made here as a
+    real MLflow run holding a Doom config.toml: the engine fails before anything else is read)."""
+    from oprl_cli.config import RunConfig
+
     shadow = tmp_path / "shadow" / "vizdoom"
     shadow.mkdir(parents=True)
     (shadow / "__init__.py").write_text(
@@ -414,14 +419,26 @@ def test_an_engine_that_fails_to_start_is_exit_1_with_its_message_and_writes_not
         "    def init(self):\n        raise ViZDoomErrorException('Could not initialize SDL video: no display')\n"
     )
     store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    args = ["train", "--env", "doom"]
+    if command != "train":
+        client = MlflowClient(store)
+        run = client.create_run(client.create_experiment("oprl-doom"), tags={"env": "doom"})
+        client.log_text(run.info.run_id, RunConfig(env="doom", learner="a2c").to_toml(), "config.toml")
+        client.set_terminated(run.info.run_id, "FINISHED" if command == "eval" else "KILLED")
+        args = ["eval", run.info.run_id] if command == "eval" else ["train", "--resume", run.info.run_id]
     env = {"PYTHONPATH": str(shadow.parent), "OPRL_CACHE": str(tmp_path / "cache")}
-    result = oprl_cli("train", "--env", "doom", "--tracking-uri", store, env=env)
+    result = oprl_cli(*args, "--tracking-uri", store, env=env)
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
     (line,) = result.stderr.strip().splitlines()
     assert line == (
         "error: env 'doom' failed to start: ViZDoomErrorException: Could not initialize SDL video: no display"
     )
-    assert not (tmp_path / "mlruns").exists()
+    if command == "train":
+        assert not (tmp_path / "mlruns").exists()
+    else:  # the run is as it was: same status, no metric, no new artifact
+        after = client.get_run(run.info.run_id)
+        assert after.info.status == ("FINISHED" if command == "eval" else "KILLED") and not after.data.metrics
+        assert [a.path for a in client.list_artifacts(run.info.run_id)] == ["config.toml"]
 
 
 def test_a_corrupt_cached_scenario_is_rewritten_instead_of_crashing_the_engine(tmp_path):
