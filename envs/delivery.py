@@ -32,6 +32,31 @@ class DeliveryState(NamedTuple):
     charges: int
 
 
+def check_settings(
+    size: int,
+    station: tuple[int, int],
+    start: tuple[int, int],
+    packages: tuple[tuple[int, int], ...],
+    capacity: int,
+    charge_amount: int,
+    charge_ticks: int,
+    max_ticks: int,
+) -> None:
+    """ValueError naming the first constructor setting the game cannot be played with (the one place these
+    rules live: the config layer calls it too, before any env is built)."""
+    cells = [tuple(station), tuple(start), *map(tuple, packages)]
+    if any(len(c) != 2 for c in cells):
+        raise ValueError(f"station, start and packages are (row, col) pairs, got {cells}")
+    if size < 2 or any(not (0 <= r < size and 0 <= c < size) for r, c in cells):
+        raise ValueError(f"every cell must lie on the {size}x{size} grid, got {cells}")
+    if tuple(station) in map(tuple, packages):
+        raise ValueError(f"a package may not lie on the station {tuple(station)}")
+    if any(a == b for a, b in itertools.pairwise(map(tuple, packages))) or not packages:
+        raise ValueError("packages must be non-empty and consecutive packages distinct")
+    if min(capacity, charge_amount, max_ticks) < 1 or charge_ticks < 0:
+        raise ValueError("capacity, charge_amount and max_ticks must be >= 1, charge_ticks >= 0")
+
+
 class ChargingDeliveryEnv(gym.Env):
     """A UAV delivers packages on a grid and must recharge at a station to keep flying.
 
@@ -86,15 +111,7 @@ class ChargingDeliveryEnv(gym.Env):
         tight_bounds: bool = True,
         render_mode: str | None = None,
     ):
-        cells = [tuple(station), tuple(start), *map(tuple, packages)]
-        if size < 2 or any(not (0 <= r < size and 0 <= c < size) for r, c in cells):
-            raise ValueError(f"every cell must lie on the {size}x{size} grid, got {cells}")
-        if tuple(station) in map(tuple, packages):
-            raise ValueError(f"a package may not lie on the station {station}")
-        if any(a == b for a, b in itertools.pairwise(map(tuple, packages))) or not packages:
-            raise ValueError("packages must be non-empty and consecutive packages distinct")
-        if min(capacity, charge_amount, max_ticks) < 1 or charge_ticks < 0:
-            raise ValueError("capacity, charge_amount and max_ticks must be >= 1, charge_ticks >= 0")
+        check_settings(size, station, start, packages, capacity, charge_amount, charge_ticks, max_ticks)
         self.size = size
         self.station = tuple(station)
         self.start = tuple(start)

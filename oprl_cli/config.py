@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import hashlib
+import inspect
 import json
 import math
 import tomllib
@@ -18,6 +19,8 @@ from typing import Any
 
 import tomli_w
 
+from envs.delivery import ChargingDeliveryEnv
+from envs.delivery import check_settings as delivery_check
 from envs.doom.scenario import Scenario
 from envs.mo import is_mo
 from oprl_cli.names import DYNAMIC_RULES, SCHEME_NAMES
@@ -56,6 +59,8 @@ def known_env(env: str) -> bool:
 
 
 LEARNER_NAMES = ("dqn", "a2c")
+_DELIVERY = inspect.signature(ChargingDeliveryEnv.__init__).parameters
+"""The charging & delivery game's constructor parameters: DeliveryConfig's defaults."""
 CNNS = ("small", "nature")
 CLAUSES = ("op-pareto", "absolute", "pareto-only")
 """`scheme.oprl.clauses`: which clauses of OP-Pareto (Definition 2) order the pairs WeightUpdate fits."""
@@ -68,43 +73,38 @@ def _require(ok: bool, path: str, message: str) -> None:
 
 @dataclass(frozen=True)
 class DeliveryConfig:
-    """Constructor settings of the charging & delivery game (`envs/delivery.py`); defaults = the paper's."""
+    """Constructor settings of the charging & delivery game (`envs/delivery.py`). The defaults (the paper's
+    game) and the rules a setting must follow are the env's own, read from its constructor and its
+    `check_settings`: defined once, there."""
 
-    size: int = 5
+    size: int = _DELIVERY["size"].default
     """Grid side."""
-    station: tuple[int, ...] = (0, 4)
+    station: tuple[int, ...] = _DELIVERY["station"].default
     """Charging station cell (row, col); row 0 is the top."""
-    start: tuple[int, ...] = (0, 0)
+    start: tuple[int, ...] = _DELIVERY["start"].default
     """Agent's start cell."""
-    packages: tuple[tuple[int, ...], ...] = (
-        (1, 4), (4, 0), (2, 0), (4, 4), (0, 2), (4, 3), (0, 0), (4, 2), (2, 4), (4, 1), (3, 3), (2, 0),
-    )  # fmt: skip
+    packages: tuple[tuple[int, ...], ...] = _DELIVERY["packages"].default
     """Package cells in order of appearance (Appendix C-A)."""
-    capacity: int = 20
+    capacity: int = _DELIVERY["capacity"].default
     """Battery capacity (starts full)."""
-    charge_amount: int = 20
+    charge_amount: int = _DELIVERY["charge_amount"].default
     """Battery units per charge."""
-    charge_ticks: int = 5
+    charge_ticks: int = _DELIVERY["charge_ticks"].default
     """Extra ticks a charge takes."""
-    max_ticks: int = 100
+    max_ticks: int = _DELIVERY["max_ticks"].default
     """Ticks before truncation."""
-    tight_bounds: bool = True
+    tight_bounds: bool = _DELIVERY["tight_bounds"].default
     """The observation space bounds the charges feature by the most charges an episode can hold,
     ceil(max_ticks / (1 + charge_ticks)) = 17, so the networks' [0, 1] input scaling spans it (False:
     by max_ticks, as before, which squeezed it into [0, 0.17])."""
 
     def validate(self, path: str) -> None:
-        cells = [self.station, self.start, *self.packages]
-        _require(all(len(c) == 2 for c in cells), path, "station, start and packages are (row, col) pairs")
-        _require(
-            all(0 <= v < self.size for c in cells for v in c),
-            path,
-            f"every cell must lie on the {self.size}x{self.size} grid",
-        )
-        for name in ("size", "capacity", "charge_amount", "max_ticks"):
-            _require(getattr(self, name) >= 1, f"{path}.{name}", f"must be >= 1, got {getattr(self, name)}")
-        _require(self.charge_ticks >= 0, f"{path}.charge_ticks", "must be >= 0")
-        _require(len(self.packages) >= 1, f"{path}.packages", "needs at least one package")
+        settings = dataclasses.asdict(self)
+        settings.pop("tight_bounds")
+        try:
+            delivery_check(**settings)
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"{path}: {exc}") from None
 
 
 @dataclass(frozen=True)

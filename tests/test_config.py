@@ -58,6 +58,9 @@ def test_parse_set(item, expected):
         ({"dqn.batch_size": "big"}, "dqn.batch_size: expected int, got 'big'"),
         ({"dqn.exploration_final_eps": 0.0}, "exploration_final_eps: must be in (0, 1]"),
         ({"delivery.station": [7, 7]}, "every cell must lie on the 5x5 grid"),
+        # the env's own rules (envs/delivery.py: check_settings), checked before any env is built
+        ({"delivery.station": [1, 4]}, "delivery: a package may not lie on the station (1, 4)"),
+        ({"delivery.packages": [[1, 1], [1, 1]]}, "delivery: packages must be non-empty and consecutive packages"),
         ({"dqn.learning_rate": float("inf")}, "dqn.learning_rate: must be a finite number, got inf"),
         ({"scheme.oprl.label_noise": float("nan")}, "scheme.oprl.label_noise: must be a finite number, got nan"),
         (

@@ -136,19 +136,19 @@ def delivery_baselines(col: Collected) -> pd.DataFrame:
 def policy_map(
     tracker: Tracker, run_id: str, batteries: Sequence[int], package: int = 1, charges: int = 1
 ) -> np.ndarray:
-    """Greedy action of a run's Q-network on every cell, per battery level: [len(batteries), size, size]."""
+    """Greedy action of a run's Q-network on every cell, per battery level: [len(batteries), size, size].
+    The observations are the env's own (`observe` of each state), so the map follows its encoding."""
+    from envs.delivery import DeliveryState
     from oprl_cli.trainer import build
 
     cfg = from_toml(tracker.download_text(run_id, "config.toml"))
     _, _, learner = build(cfg)
     learner.load_policy_state(0, tracker.download_torch(run_id, "policy.pt"))
-    d = cfg.delivery
-    pkg_cell = d.packages[package][0] * d.size + d.packages[package][1]
-    obs = np.array(
-        [[cell, b, pkg_cell, charges] for b in batteries for cell in range(d.size * d.size)], dtype=np.float32
-    )
+    env = make_env(cfg).unwrapped
+    cells = [(row, col) for row in range(env.size) for col in range(env.size)]
+    obs = np.stack([env.observe(DeliveryState(0, r, c, b, package, charges)) for b in batteries for r, c in cells])
     actions = learner.act([obs], [None])[0]
-    return actions.reshape(len(batteries), d.size, d.size)
+    return actions.reshape(len(batteries), env.size, env.size)
 
 
 def plot_policy_maps(tracker: Tracker, col: Collected, path: Path, batteries: Sequence[int] = (18, 10, 4)) -> list[str]:
