@@ -66,6 +66,16 @@ def ablation_table(tracker: Tracker, col: Collected) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _first_runs(cells: list[Cell]) -> list[tuple[str, str]]:
+    """(grid, run id of its lowest seed) per cell with runs, each run once (the ablation's all-fixes grid
+    and the baselines' oprl grid hold the same runs)."""
+    seen: dict[str, str] = {}
+    for cell in cells:
+        if len(cell.runs):
+            seen.setdefault(str(cell.runs.sort_values("seed").iloc[0]["run_id"]), cell.grid)
+    return [(grid, run_id) for run_id, grid in seen.items()]
+
+
 def plot_balancer(tracker: Tracker, cells: list[Cell], path: Path, objective: str, feature: str) -> str | None:
     """Per cell (one line each, seed 0's run): ordered pairs by clause, the largest logit gap, and the weight
     of `objective` at its rewarded steps per bin of `feature`, over env steps. None when no run has them."""
@@ -74,7 +84,7 @@ def plot_balancer(tracker: Tracker, cells: list[Cell], path: Path, objective: st
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [(c.grid, c.runs.sort_values("seed").iloc[0]["run_id"]) for c in cells if len(c.runs)]
+    runs = _first_runs(cells)
     if not runs:
         return None
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
@@ -110,13 +120,10 @@ def plot_contrasts(tracker: Tracker, cells: list[Cell], path: Path, objective: s
 
     clauses = ("absolute", "pareto_only")
     rows = []
-    for cell in cells:
-        if not len(cell.runs):
-            continue
-        run_id = cell.runs.sort_values("seed").iloc[0]["run_id"]
+    for grid, run_id in _first_runs(cells):
         keys = [k for k in tracker.metric_keys(run_id) if k.startswith(f"balancer/contrast_{objective}/")]
         if keys:
-            rows.append((cell.grid, run_id, keys))
+            rows.append((grid, run_id, keys))
     if not rows:
         return None
     fig, axes = plt.subplots(len(rows), 2, figsize=(11, 3.2 * len(rows)), squeeze=False)

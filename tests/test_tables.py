@@ -139,8 +139,12 @@ def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure
     )
     assert "missing run: delivery__oprl__M12-K6__s0 (ablation grid tight-bounds)" in ts.notes
     assert (tmp_path / "balancer.png").stat().st_size > 10_000 and "before-fixes" in ts.figures["balancer.png"]
-    # both runs logged each clause's contrasts: one row of the clauses figure each
-    assert (tmp_path / "clauses.png").stat().st_size > 10_000 and ts.figures["clauses.png"].count("before-fixes") == 1
+    # both runs logged each clause's contrasts: one row of the clauses figure each, the run that the oprl
+    # and all-fixes grids share drawn once
+    assert (tmp_path / "clauses.png").stat().st_size > 10_000
+    assert (
+        "(seed 0 of oprl, before-fixes)" in ts.figures["clauses.png"] and "all-fixes" not in ts.figures["clauses.png"]
+    )
 
 
 def test_an_archive_of_the_store_gives_the_same_tables_and_answers_its_reads(swept, tmp_path):
