@@ -58,7 +58,9 @@ def load_buffer(path: Path) -> TrajectoryBuffer:
 def refit_by_clause(path: Path, env: str, seeds: int = 3, cfg: OPRLConfig | None = None) -> pd.DataFrame:
     """One row per (clauses, torch seed): the pairs fitted, the weights by state bin after one WeightUpdate
     of a fresh net on the buffer saved at `path`, the largest logit gap, and the share of ALL ordered pairs
-    the fit reproduces."""
+    the fit reproduces. The net is built for `env` at its default settings (its observation bounds scale the
+    net's input), as the runs of the shipped grids are; a buffer of a run with other env settings would
+    be fitted with that run's inputs scaled differently."""
     from oprl_cli.balance.oprl import OPRL
     from oprl_cli.registry import probe
 
