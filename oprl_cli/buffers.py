@@ -8,7 +8,7 @@ indices. One member's state is the same dict a single run saves, so checkpoints 
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -64,12 +64,12 @@ class ReplayBuffer:
         rows = np.arange(self.members)[:, None]
         return ReplaySamples(*(torch.from_numpy(getattr(self, f)[rows, idx]) for f in FIELDS))
 
-    def member_state(self, member: int) -> dict[str, object]:
-        state: dict[str, object] = {f: getattr(self, f)[member].copy() for f in FIELDS}
+    def member_state(self, member: int) -> dict[str, Any]:
+        state: dict[str, Any] = {f: getattr(self, f)[member].copy() for f in FIELDS}
         state.update(pos=int(self.pos[member]), size=int(self.size[member]))
         return state
 
-    def load_member_state(self, member: int, state: dict[str, object]) -> None:
+    def load_member_state(self, member: int, state: dict[str, Any]) -> None:
         for f in FIELDS:
             if f in state:
                 getattr(self, f)[member] = state[f]

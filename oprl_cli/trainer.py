@@ -15,11 +15,13 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Protocol
+from types import FrameType
+from typing import Any, Protocol, cast
 
 import numpy as np
 import pandas as pd
 import torch
+from gymnasium import spaces
 
 from oprl_cli import obs as obs_util
 from oprl_cli.balance import RewardScheme, Trajectory, has_network, make_scheme
@@ -66,7 +68,7 @@ def _stop_requests() -> Iterator[dict[str, str]]:
         yield flag
         return
 
-    def handler(signum, frame):
+    def handler(signum: int, frame: FrameType | None) -> None:
         if flag:
             if signum == signal.SIGINT:
                 raise KeyboardInterrupt
@@ -145,6 +147,7 @@ def build_population(cfgs: list[RunConfig]) -> tuple[EnvInfo, list[RewardScheme]
         torch.manual_seed(cfg.seed)
         schemes.append(make_scheme(cfg.scheme, mine, np.random.default_rng([cfg.seed, 1])))
         if cfg.learner == "dqn":
+            assert isinstance(info.action_space, spaces.Discrete)  # registry.check_config refuses other actions
             inits.append(DQNMember(
                 cfg.dqn, cfg.gamma, cfg.total_steps, np.random.default_rng([cfg.seed, 0]), cfg.discount_ticks,
                 QNetwork(mine.observation_space, int(info.action_space.n), cfg.dqn.hidden),
@@ -176,6 +179,9 @@ class _Episode:
 
     def __init__(self, reward_dim: int) -> None:
         self.reward_dim = reward_dim
+        self._clear()
+
+    def _clear(self) -> None:
         self.obs: list[Any] = []
         self.actions: list[int] = []
         self.rewards: list[np.ndarray] = []
@@ -193,7 +199,7 @@ class _Episode:
         obs = obs_util.stack(self.obs) if self.obs else empty_obs
         rewards = np.stack(self.rewards) if self.rewards else np.zeros((0, self.reward_dim), np.float32)
         traj = Trajectory(obs, np.asarray(self.actions, dtype=np.int64), rewards, self.length)
-        self.__init__(self.reward_dim)
+        self._clear()
         return traj
 
 
@@ -426,7 +432,9 @@ def _fail_alone(mem: _Member, work: Callable[..., None], *args: Any) -> None:
         mem.error = exc
 
 
-def _step_member(mem: _Member, learner: Learner, actions: np.ndarray, names, clock: _Clock, solo: bool) -> None:
+def _step_member(
+    mem: _Member, learner: Learner, actions: np.ndarray, names: tuple[str, ...], clock: _Clock, solo: bool
+) -> None:
     cfg, scheme = mem.cfg, mem.scheme
     step = mem.venv.step(actions)
     clock.lap("env")
@@ -441,8 +449,8 @@ def _step_member(mem: _Member, learner: Learner, actions: np.ndarray, names, clo
         raise RuntimeError(f"fail_at_step={cfg.fail_at_step} reached (a deliberate test failure)")
 
     # 2. finished episodes go to the scheme (OP-RL's trajectory buffer) and to tracking
-    for i in np.flatnonzero(step.terminated | step.truncated):
-        traj = mem.running[i].finish(mem.empty_obs)
+    for j in np.flatnonzero(step.terminated | step.truncated):
+        traj = mem.running[j].finish(mem.empty_obs)
         scheme.observe_episode(traj)
         totals = traj.rewards.sum(axis=0)
         mem.episodes += 1
@@ -474,7 +482,7 @@ def _record(mem: _Member, metrics: dict[str, float]) -> None:
         mem.window.setdefault(key, []).append(value)
 
 
-def _report(mem: _Member, learner: Learner, names, clock: _Clock) -> None:
+def _report(mem: _Member, learner: Learner, names: tuple[str, ...], clock: _Clock) -> None:
     cfg, now = mem.cfg, time.perf_counter()
     if mem.env_steps - mem.last_log_steps >= cfg.log_interval or mem.env_steps >= cfg.total_steps:
         metrics = {k: float(np.mean(v)) for k, v in mem.window.items()}
@@ -522,12 +530,14 @@ def evaluate(
             total = np.zeros(info.reward_dim)
             while not done:
                 if frames is not None and episode == 0:
-                    frames.append(env.render())
+                    # render_mode="rgb_array": one RGB array per call (Gymnasium types the return of every mode)
+                    frames.append(cast(np.ndarray, env.render()))
                 action = policy(obs)
                 with torch.no_grad():
                     batch = obs_util.to_tensor(obs_util.stack([obs]))
                     w = scheme.weights(batch, torch.tensor([action]))[0].numpy()
-                next_obs, reward, term, trunc, next_state = env.step(action)
+                next_obs, step_reward, term, trunc, next_state = env.step(action)
+                reward = np.asarray(step_reward)  # a reward VECTOR (MO-Gymnasium); Gymnasium types it a scalar
                 described = _scalars(state)
                 if not described and isinstance(obs, np.ndarray) and obs.ndim == 1:  # e.g. an mo: env
                     described = {f"obs{i}": v.item() for i, v in enumerate(obs)}
@@ -539,7 +549,7 @@ def evaluate(
                 ret_w += float(np.dot(w, reward))
                 obs, state, done, t = next_obs, next_state, term or trunc, t + 1
             if frames is not None and episode == 0:
-                frames.append(env.render())
+                frames.append(cast(np.ndarray, env.render()))
             totals.append(total)
             lengths.append(t)
             balanced.append(ret_w)

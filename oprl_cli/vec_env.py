@@ -26,14 +26,15 @@ def step_ticks(infos: list[dict[str, Any]]) -> np.ndarray:
 
 
 class StepBatch(NamedTuple):
-    obs: np.ndarray
+    obs: obs_util.Obs
     """Next observations; the reset observation where an episode just ended."""
     rewards: np.ndarray
     """[n_envs, reward_dim] float32 reward vectors."""
     terminated: np.ndarray
     truncated: np.ndarray
-    final_obs: np.ndarray
-    """The true next observation of every env (the terminal one where an episode ended)."""
+    final_obs: obs_util.Obs
+    """The true next observation of every env (the terminal one where an episode ended); from a worker
+    process, (the envs that ended, their rows) only."""
     infos: list[dict[str, Any]]
     """Each env's info of this step (of the last step where an episode ended)."""
     reset_infos: list[dict[str, Any] | None]
@@ -47,7 +48,7 @@ class SyncVecEnv:
         self.envs = [fn() for fn in env_fns]
         self.num_envs = len(self.envs)
 
-    def reset(self, seed: int) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    def reset(self, seed: int) -> tuple[obs_util.Obs, list[dict[str, Any]]]:
         results = [env.reset(seed=seed + i) for i, env in enumerate(self.envs)]
         return obs_util.stack([o for o, _ in results]), [i for _, i in results]
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Protocol, TypeGuard
+
 import numpy as np
 import torch
 
@@ -30,5 +32,12 @@ def make_scheme(cfg: SchemeConfig, info: EnvInfo, rng: np.random.Generator) -> R
     raise ValueError(f"unknown scheme {cfg.name!r}")
 
 
-def has_network(scheme: RewardScheme) -> bool:
+class NetworkScheme(Protocol):
+    """A scheme with a learned weight network (OP-RL): `has_network` narrows a `RewardScheme` to it."""
+
+    @property
+    def net(self) -> torch.nn.Module: ...
+
+
+def has_network(scheme: RewardScheme) -> TypeGuard[NetworkScheme]:
     return isinstance(getattr(scheme, "net", None), torch.nn.Module)

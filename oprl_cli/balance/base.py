@@ -25,7 +25,8 @@ class Trajectory(NamedTuple):
 
     @property
     def returns(self) -> np.ndarray:
-        return self.rewards.sum(axis=0)
+        returns: np.ndarray = self.rewards.sum(axis=0)
+        return returns
 
 
 class RewardScheme:
@@ -41,7 +42,7 @@ class RewardScheme:
         """[batch, reward_dim] weights of each state-action pair."""
         raise NotImplementedError
 
-    def scalarize(self, obs, actions: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
+    def scalarize(self, obs: obs_util.Obs, actions: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
         """r_w(s, a) = sum_i w_i(s, a) * r_i(s, a), the balanced reward of eq. (4).
 
         Weights are computed only where the reward vector is non-zero (elsewhere r_w = 0 whatever w is):
@@ -75,8 +76,8 @@ class RewardScheme:
         """One balancing phase; returns `balancer/` metrics."""
         return {}
 
-    def state_dict(self) -> dict[str, object]:
+    def state_dict(self) -> dict[str, Any]:
         return {}
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict` returned."""

@@ -8,7 +8,7 @@ buffer small (a Doom trajectory of 1000 frames has a few dozen rewarding ones).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -21,7 +21,7 @@ from oprl_cli.balance.op_pareto import dominance_matrix, top_k
 class Packed(NamedTuple):
     """The buffer's rewarding transitions, concatenated, as tensors."""
 
-    obs: object
+    obs: obs_util.Obs
     """A tensor, or a dict of tensors for Dict observation spaces."""
     actions: torch.Tensor
     rewards: torch.Tensor
@@ -84,9 +84,9 @@ class TrajectoryBuffer:
         rewards = torch.from_numpy(np.concatenate([r for _, _, r in self.rows]).astype(np.float32))
         return Packed(obs, actions, rewards, offsets)
 
-    def state_dict(self) -> dict[str, object]:
+    def state_dict(self) -> dict[str, Any]:
         return {"returns": self.returns, "rows": self.rows, "born": self.born, "count": self._count}
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         self.returns, self.rows, self.born = state["returns"], state["rows"], state["born"]
         self._count = state["count"]

@@ -18,7 +18,7 @@ balancing or collapsing to the main objective over training.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -34,20 +34,21 @@ class StateFeature(NamedTuple):
     """The env's state feature the weights are shown against, and its bin edges."""
 
     name: str
-    index: int
+    column: int
     """Its column in the flat observation (or in a Dict observation's `features`)."""
     edges: np.ndarray
     """BINS + 1 edges over the feature's range in the observation space."""
 
 
-def state_feature(name: str | None, feature_names: tuple[str, ...], space: spaces.Space) -> StateFeature | None:
+def state_feature(name: str | None, feature_names: tuple[str, ...], space: spaces.Space[Any]) -> StateFeature | None:
     """The feature `name` with bins over its observation-space bounds; None when the env names none."""
     if name is None:
         return None
     box = space["features"] if isinstance(space, spaces.Dict) else space
-    index = feature_names.index(name)
-    low, high = float(box.low.reshape(-1)[index]), float(box.high.reshape(-1)[index])
-    return StateFeature(name, index, np.linspace(low, high, BINS + 1))
+    assert isinstance(box, spaces.Box)  # the env's named features are a flat Box (or a Dict's `features`)
+    column = feature_names.index(name)
+    low, high = float(box.low.reshape(-1)[column]), float(box.high.reshape(-1)[column])
+    return StateFeature(name, column, np.linspace(low, high, BINS + 1))
 
 
 def pair_clauses(returns: np.ndarray, pairs: np.ndarray) -> dict[str, float]:
@@ -65,7 +66,8 @@ def logit_gaps(logits: torch.Tensor) -> dict[str, float]:
 
 
 def _bins(values: np.ndarray, feature: StateFeature) -> np.ndarray:
-    return np.clip(np.digitize(values, feature.edges[1:-1]), 0, BINS - 1)
+    bins: np.ndarray = np.clip(np.digitize(values, feature.edges[1:-1]), 0, BINS - 1)
+    return bins
 
 
 def _bin_name(feature: StateFeature, b: int) -> str:
@@ -131,7 +133,7 @@ def of_fit(
     out = logit_gaps(logits)
     if feature is not None:
         vec = packed.obs["features"] if isinstance(packed.obs, dict) else packed.obs
-        values = vec[:, feature.index].numpy()
+        values = vec[:, feature.column].numpy()
         weights = torch.softmax(logits, -1).numpy()
         rewards = packed.rewards.numpy()
         out.update(weights_by_state(weights, rewards, values, feature, names))

@@ -14,6 +14,7 @@ sorted by main return first.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 
 def pareto_dominates(a: np.ndarray, b: np.ndarray) -> bool:
@@ -36,7 +37,7 @@ def dominance_matrix(returns: np.ndarray) -> np.ndarray:
         [N, N] bool matrix; O(N^2 d) memory and time, vectorised.
     """
     a, b = returns[:, None, :], returns[None, :, :]
-    pareto = np.all(a >= b, axis=-1) & np.any(a > b, axis=-1)
+    pareto: npt.NDArray[np.bool_] = np.all(a >= b, axis=-1) & np.any(a > b, axis=-1)
     return (returns[:, None, 0] > returns[None, :, 0]) | pareto
 
 
@@ -45,7 +46,8 @@ def by_absolute_clause(returns: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     (a larger main return), False where only Pareto dominance does (main returns tied)."""
     if not len(pairs):
         return np.zeros(0, dtype=bool)
-    return returns[pairs[:, 0], 0] > returns[pairs[:, 1], 0]
+    absolute: npt.NDArray[np.bool_] = returns[pairs[:, 0], 0] > returns[pairs[:, 1], 0]
+    return absolute
 
 
 def front_ranks(dominance: np.ndarray) -> np.ndarray:

@@ -15,9 +15,11 @@ The fit itself is `preference.fit`; what each iteration did is logged by `diagno
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 import torch
+from gymnasium import spaces
 
 from oprl_cli import obs as obs_util
 from oprl_cli.balance import diagnostics
@@ -45,6 +47,7 @@ class OPRL(RewardScheme):
 
     def _new_net(self) -> WeightNet:
         info, cfg = self.info, self.cfg
+        assert isinstance(info.action_space, spaces.Discrete)  # registry.check_config refuses other actions
         return WeightNet(
             info.observation_space,
             int(info.action_space.n),
@@ -60,7 +63,8 @@ class OPRL(RewardScheme):
         )
 
     def weights(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.net(obs, actions)
+        weights: torch.Tensor = self.net(obs, actions)
+        return weights
 
     def policy_may_learn(self) -> bool:
         return self.iteration > 0 or not self.cfg.policy_waits
@@ -125,7 +129,8 @@ class OPRL(RewardScheme):
         if self.cfg.clauses == "op-pareto":
             return pairs
         absolute = by_absolute_clause(returns, pairs)
-        return pairs[absolute if self.cfg.clauses == "absolute" else ~absolute]
+        fitted: np.ndarray = pairs[absolute if self.cfg.clauses == "absolute" else ~absolute]
+        return fitted
 
     def _weight_diagnostics(self, packed: Packed, returns: np.ndarray, pairs: np.ndarray) -> dict[str, float]:
         """Logit gaps and, per state bin, the weights at the buffer's rewarding steps and each clause's
@@ -144,7 +149,7 @@ class OPRL(RewardScheme):
             ret = self.learned_returns(packed, np.arange(len(self.buffer))).numpy()
         return float(np.mean(ret[pairs[:, 0]] > ret[pairs[:, 1]]))
 
-    def state_dict(self) -> dict[str, object]:
+    def state_dict(self) -> dict[str, Any]:
         return {
             "net": self.net.state_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -154,7 +159,7 @@ class OPRL(RewardScheme):
             "rng": self.rng.bit_generator.state,
         }
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         self.net.load_state_dict(state["net"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.buffer.load_state_dict(state["buffer"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from gymnasium import spaces
@@ -19,7 +20,7 @@ class WeightNet(nn.Module):
 
     def __init__(
         self,
-        obs_space: spaces.Space,
+        obs_space: spaces.Space[Any],
         n_actions: int,
         reward_dim: int,
         hidden: Sequence[int],
@@ -36,6 +37,7 @@ class WeightNet(nn.Module):
             # Start from w = (p, (1-p)/(d-1), ...) in every state: the balanced reward begins close
             # to the main reward and the learned comparisons move it from there.
             last = self.head[-1]
+            assert isinstance(last, nn.Linear)  # mlp() ends with the output layer
             nn.init.zeros_(last.weight)
             bias = torch.zeros(reward_dim)
             bias[0] = math.log(initial_main_weight * (reward_dim - 1) / (1 - initial_main_weight))
@@ -44,7 +46,8 @@ class WeightNet(nn.Module):
     def logits(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The pre-softmax outputs (their spread is the margin `diagnostics.logit_gaps` watches)."""
         x = torch.cat([self.encoder(obs), F.one_hot(actions.long(), self.n_actions).float()], dim=-1)
-        return self.head(x)
+        logits: torch.Tensor = self.head(x)
+        return logits
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return torch.softmax(self.logits(obs, actions), dim=-1)

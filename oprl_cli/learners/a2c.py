@@ -9,7 +9,7 @@ bootstrapping from the value of the true final observation on truncation and not
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -22,7 +22,7 @@ from oprl_cli.balance.base import RewardScheme
 from oprl_cli.config import A2CConfig
 from oprl_cli.learners.networks import obs_encoder
 from oprl_cli.registry import EnvInfo
-from oprl_cli.vec_env import step_ticks
+from oprl_cli.vec_env import StepBatch, step_ticks
 
 State = tuple[torch.Tensor, torch.Tensor]
 
@@ -30,7 +30,7 @@ State = tuple[torch.Tensor, torch.Tensor]
 class RecurrentActorCritic(nn.Module):
     """encoder -> LSTM -> (policy logits, value). The LSTM state is zeroed where an episode starts."""
 
-    def __init__(self, obs_space: spaces.Space, n_actions: int, cnn: str, lstm_hidden: int):
+    def __init__(self, obs_space: spaces.Space[Any], n_actions: int, cnn: str, lstm_hidden: int):
         super().__init__()
         self.encoder, dim = obs_encoder(obs_space, cnn)
         self.lstm = nn.LSTM(dim, lstm_hidden)
@@ -46,13 +46,13 @@ class RecurrentActorCritic(nn.Module):
         zeros = torch.zeros(1, n, self.lstm.hidden_size)
         return zeros, zeros.clone()
 
-    def step(self, obs, state: State, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, State]:
+    def step(self, obs: obs_util.Obs, state: State, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, State]:
         """One time step for a batch of envs: logits [N, A], values [N], the next state."""
         keep = (1.0 - starts).view(1, -1, 1)
         out, state = self.lstm(self.encoder(obs)[None], (state[0] * keep, state[1] * keep))
         return self.pi(out[0]), self.v(out[0]).squeeze(-1), state
 
-    def sequence(self, obs, state: State, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def sequence(self, obs: obs_util.Obs, state: State, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A rollout: obs flattened over [T * N], starts [T, N] -> logits [T, N, A], values [T, N]."""
         steps, n = starts.shape
         x = self.encoder(obs).view(steps, n, -1)  # one CNN batch for the whole rollout
@@ -91,10 +91,11 @@ class Rollout(NamedTuple):
 class RolloutStorage:
     """Fixed [n_steps, n_envs] arrays filled one vector step at a time."""
 
-    def __init__(self, n_steps: int, n_envs: int, obs_space: spaces.Space, reward_dim: int):
+    def __init__(self, n_steps: int, n_envs: int, obs_space: spaces.Space[Any], reward_dim: int):
         self.n_steps, self.n_envs = n_steps, n_envs
 
-        def alloc(space: spaces.Box) -> np.ndarray:
+        def alloc(space: spaces.Space[Any]) -> np.ndarray:
+            assert isinstance(space, spaces.Box)  # networks.obs_encoder accepted it: Boxes (or a Dict of them) only
             return np.zeros((n_steps, n_envs, *space.shape), dtype=space.dtype)
 
         self.obs = (
@@ -115,7 +116,16 @@ class RolloutStorage:
     def full(self) -> bool:
         return self.pos >= self.n_steps
 
-    def add(self, obs, actions, rewards, starts, dones, truncation_values, ticks) -> None:
+    def add(
+        self,
+        obs: obs_util.Obs,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        starts: np.ndarray,
+        dones: np.ndarray,
+        truncation_values: np.ndarray,
+        ticks: np.ndarray,
+    ) -> None:
         p = self.pos
         if isinstance(self.obs, dict):
             for key, value in obs.items():
@@ -126,7 +136,8 @@ class RolloutStorage:
         self.dones[p], self.truncation_values[p], self.ticks[p] = dones, truncation_values, ticks
         self.pos += 1
 
-    def get(self, last_obs, last_starts: np.ndarray) -> Rollout:
+    def get(self, last_obs: obs_util.Obs, last_starts: np.ndarray) -> Rollout:
+        assert self.initial_state is not None  # A2C.act sets it at the rollout's first step
         flat = obs_util.tree_map(lambda a: torch.from_numpy(a.reshape(-1, *a.shape[2:])), self.obs)
         rollout = Rollout(
             flat,
@@ -163,24 +174,26 @@ class A2C:
 
     def __init__(self, cfg: A2CConfig, info: EnvInfo, gamma: float, n_envs: int, discount_ticks: bool = True):
         self.cfg, self.gamma, self.n_envs, self.discount_ticks = cfg, gamma, n_envs, discount_ticks
+        assert isinstance(info.action_space, spaces.Discrete)  # registry.check_config refuses other actions
         self.net = RecurrentActorCritic(info.observation_space, int(info.action_space.n), cfg.cnn, cfg.lstm_hidden)
         self.optimizer = torch.optim.RMSprop(self.net.parameters(), lr=cfg.learning_rate, alpha=0.99, eps=1e-5)
         self.storage = RolloutStorage(cfg.n_steps, n_envs, info.observation_space, info.reward_dim)
         self.state = self.net.initial_state(n_envs)
         self.starts = np.ones(n_envs, np.float32)
-        self.last_obs = None
+        self.last_obs: obs_util.Obs = None
         self.n_updates = 0
 
     # -- acting -------------------------------------------------------------------------------------------
-    def act(self, obs, env_steps: int | None) -> np.ndarray:
+    def act(self, obs: obs_util.Obs, env_steps: int | None) -> np.ndarray:
         """Sample an action per env from the current policy (and advance the LSTM state)."""
         if self.storage.pos == 0:
             self.storage.initial_state = (self.state[0].clone(), self.state[1].clone())
         with torch.no_grad():
             logits, _, self.state = self.net.step(obs_util.to_tensor(obs), self.state, torch.from_numpy(self.starts))
-            return torch.distributions.Categorical(logits=logits).sample().numpy()
+            actions: np.ndarray = torch.distributions.Categorical(logits=logits).sample().numpy()
+            return actions
 
-    def observe(self, obs, actions: np.ndarray, step) -> None:
+    def observe(self, obs: obs_util.Obs, actions: np.ndarray, step: StepBatch) -> None:
         """Store the vector step (a `StepBatch`) that followed `act(obs)`."""
         truncation_values = np.zeros(self.n_envs, np.float32)
         cut = np.flatnonzero(step.truncated & ~step.terminated)
@@ -202,7 +215,7 @@ class A2C:
         state = self.net.initial_state(1)
         starts = torch.zeros(1)
 
-        def act(obs) -> int:
+        def act(obs: obs_util.Obs) -> int:
             nonlocal state
             with torch.no_grad():
                 batch = obs_util.to_tensor(obs_util.stack([obs]))
@@ -260,7 +273,7 @@ class A2C:
     def load_policy_state(self, state: dict[str, torch.Tensor]) -> None:
         self.net.load_state_dict(state)
 
-    def state_dict(self) -> dict[str, object]:
+    def state_dict(self) -> dict[str, Any]:
         """Everything, including the unfinished rollout and the envs' LSTM states (exact resume)."""
         return {
             "net": self.net.state_dict(),
@@ -272,7 +285,7 @@ class A2C:
             "last_obs": self.last_obs,
         }
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         self.net.load_state_dict(state["net"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.n_updates = state["n_updates"]

@@ -12,11 +12,15 @@ per-member means, gradient clipping uses each member's own norm, and Adam keeps 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, TypeGuard, cast
 
 import torch
 from torch import nn
 
 from oprl_cli.learners.networks import BoxScaler, QNetwork
+
+if TYPE_CHECKING:
+    from oprl_cli.balance.weight_net import WeightNet
 
 
 def stacked_mlp(h: torch.Tensor, layers: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
@@ -36,13 +40,18 @@ class BatchedQ(nn.Module):
     [in, out] blocks, then biases), so Adam and gradient clipping are a handful of operations on one
     tensor whatever the depth; the layers are views of it."""
 
+    low: torch.Tensor
+    scale: torch.Tensor
+
     def __init__(self, templates: Sequence[QNetwork]):
         super().__init__()
+        scalers: list[BoxScaler] = []
         for net in templates:
             if not isinstance(net.encoder, BoxScaler):
                 raise ValueError("population training needs flat vector observations (a Box of one dimension)")
-        self.register_buffer("low", torch.stack([t.encoder.low for t in templates])[:, None])
-        self.register_buffer("scale", torch.stack([t.encoder.scale for t in templates])[:, None])
+            scalers.append(net.encoder)
+        self.register_buffer("low", torch.stack([s.low for s in scalers])[:, None])
+        self.register_buffer("scale", torch.stack([s.scale for s in scalers])[:, None])
         linears = [[m for m in t.head if isinstance(m, nn.Linear)] for t in templates]
         self.shapes = [(lin.in_features, lin.out_features) for lin in linears[0]]
         rows = []
@@ -87,7 +96,7 @@ class BatchedQ(nn.Module):
         self.flat[m] = other.flat[m]
 
 
-def stackable_weight_net(module: object) -> bool:
+def stackable_weight_net(module: object) -> TypeGuard[WeightNet]:
     """A weight net whose members can be evaluated stacked: a BoxScaler encoder, an MLP head."""
     head = getattr(module, "head", None)
     return isinstance(getattr(module, "encoder", None), BoxScaler) and isinstance(head, nn.Sequential)
@@ -103,7 +112,7 @@ class StackedWeightNets:
         self.stacked: tuple[torch.Tensor, torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]] | None = None
 
     @torch.no_grad()
-    def __call__(self, nets: Sequence[nn.Module], obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def __call__(self, nets: Sequence[WeightNet], obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Net g on row g of obs [G, B, d] and actions [G, B]: weights [G, B, reward_dim]."""
         key = tuple(x for n in nets for p in n.parameters() for x in (id(p), p._version))
         if key != self.key or self.stacked is None:
@@ -115,8 +124,9 @@ class StackedWeightNets:
                 )
                 for i in range(len(linears[0]))
             ]
-            low = torch.stack([n.encoder.low for n in nets])[:, None]
-            scale = torch.stack([n.encoder.scale for n in nets])[:, None]
+            scalers = [cast(BoxScaler, n.encoder) for n in nets]  # stackable_weight_net checked each
+            low = torch.stack([s.low for s in scalers])[:, None]
+            scale = torch.stack([s.scale for s in scalers])[:, None]
             self.key, self.stacked = key, (low, scale, layers)
         low, scale, layers = self.stacked
         onehot = torch.nn.functional.one_hot(actions.long(), nets[0].n_actions).float()
@@ -136,7 +146,13 @@ class MemberAdam:
     """Adam (Kingma & Ba; torch's defaults betas (0.9, 0.999), eps 1e-8) over stacked [P, ...] parameters,
     with a step count and a learning rate per member; members outside `active` are left as they are."""
 
-    def __init__(self, params: Sequence[torch.Tensor], lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
+    def __init__(
+        self,
+        params: Sequence[torch.Tensor],
+        lr: torch.Tensor,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ):
         self.params = list(params)
         self.lr = lr.reshape(-1, 1).float()  # [P, 1]: parameters are [P, n] (BatchedQ.flat)
         self.b1, self.b2, self.eps = betas[0], betas[1], eps
@@ -155,6 +171,7 @@ class MemberAdam:
         root_bias2 = (1.0 - self.b2**steps).sqrt()
         for p, m, v in zip(self.params, self.exp_avg, self.exp_avg_sq, strict=True):
             g = p.grad
+            assert g is not None  # step() follows the backward pass
             m.mul_(c1).add_(g, alpha=1.0 - self.b1)
             v.mul_(c2).addcmul_(g, g, value=1.0 - self.b2)
             p.sub_(step_size * m / (v.sqrt() / root_bias2 + self.eps))
@@ -163,14 +180,14 @@ class MemberAdam:
         for p in self.params:
             p.grad = None
 
-    def member_state(self, m: int) -> dict[str, object]:
+    def member_state(self, m: int) -> dict[str, Any]:
         return {
             "step": float(self.steps[m]),
             "exp_avg": [t[m].clone() for t in self.exp_avg],
             "exp_avg_sq": [t[m].clone() for t in self.exp_avg_sq],
         }
 
-    def load_member_state(self, m: int, state: dict[str, object]) -> None:
+    def load_member_state(self, m: int, state: dict[str, Any]) -> None:
         self.steps[m] = state["step"]
         for t, saved in zip(self.exp_avg, state["exp_avg"], strict=True):
             t[m] = saved

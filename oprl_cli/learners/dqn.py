@@ -11,9 +11,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
+from gymnasium import spaces
 from torch.nn import functional as F
 
 from oprl_cli.balance.base import RewardScheme
@@ -23,7 +25,7 @@ from oprl_cli.learners.base import first_bad_parameter
 from oprl_cli.learners.batched import BatchedQ, MemberAdam, StackedWeightNets, clip_member_grads, stackable_weight_net
 from oprl_cli.learners.networks import QNetwork
 from oprl_cli.registry import EnvInfo
-from oprl_cli.vec_env import step_ticks
+from oprl_cli.vec_env import StepBatch, step_ticks
 
 SHARED = ("buffer_size", "batch_size", "hidden")
 """DQN settings every member of one population must share (they shape the stacked arrays)."""
@@ -59,6 +61,7 @@ class DQN:
         self.rngs = [mem.rng for mem in members]
         self.discount_ticks = [mem.discount_ticks for mem in members]
         self.members = len(members)
+        assert isinstance(info.action_space, spaces.Discrete)  # registry.check_config refuses other actions
         self.n_actions = int(info.action_space.n)
         self.q = BatchedQ([mem.init for mem in members])
         self.target = BatchedQ([mem.init for mem in members])
@@ -66,6 +69,7 @@ class DQN:
         self.gamma = torch.tensor([mem.gamma for mem in members], dtype=torch.float32)[:, None]
         self.max_grad_norm = torch.tensor([c.max_grad_norm for c in self.cfgs], dtype=torch.float32)
         self.optimizer = MemberAdam(list(self.q.parameters()), torch.tensor([c.learning_rate for c in self.cfgs]))
+        assert isinstance(info.observation_space, spaces.Box)  # BatchedQ refused other observations
         self.replay = ReplayBuffer(first.buffer_size, info.observation_space.shape, info.reward_dim, self.members)
         self.n_updates = np.zeros(self.members, dtype=np.int64)
         self._constant: tuple[torch.Tensor, torch.Tensor] | None = None  # see _scalarize
@@ -90,7 +94,7 @@ class DQN:
             out.append(np.where(explore, rng.integers(0, self.n_actions, size=greedy.shape[1]), greedy[m]))
         return out
 
-    def observe(self, m: int, obs: np.ndarray, actions: np.ndarray, step) -> None:
+    def observe(self, m: int, obs: np.ndarray, actions: np.ndarray, step: StepBatch) -> None:
         """Store the vector step (a `StepBatch`) that followed `act`; s' is the TRUE next state."""
         ticks = step_ticks(step.infos) if self.discount_ticks[m] else np.ones(len(actions), np.float32)
         self.replay.add(m, obs, actions, step.rewards, step.final_obs, step.terminated, ticks)
@@ -159,10 +163,10 @@ class DQN:
         mask, constant = self._constant
         out = (batch.rewards * constant).sum(-1) if mask.any() else torch.zeros(batch.rewards.shape[:2])
         varying = [m for m in members if not mask[m]]
-        nets = [m for m in varying if stackable_weight_net(getattr(schemes[m], "net", None))]
+        nets = {m: net for m in varying if stackable_weight_net(net := getattr(schemes[m], "net", None))}
         if nets:
-            rows = torch.tensor(nets)
-            w = self._weight_nets([schemes[m].net for m in nets], batch.obs[rows], batch.actions[rows])
+            rows = torch.tensor(list(nets))
+            w = self._weight_nets(list(nets.values()), batch.obs[rows], batch.actions[rows])
             out[rows] = (w * batch.rewards[rows]).sum(-1)
         with torch.no_grad():
             for m in varying:
@@ -180,7 +184,7 @@ class DQN:
         self.q.load_member_state(m, state)
         self.target.load_member_state(m, state)
 
-    def member_state(self, m: int) -> dict[str, object]:
+    def member_state(self, m: int) -> dict[str, Any]:
         return {
             "q": self.q.member_state(m),
             "target": self.target.member_state(m),
@@ -190,7 +194,7 @@ class DQN:
             "rng": self.rngs[m].bit_generator.state,
         }
 
-    def load_member_state(self, m: int, state: dict[str, object]) -> None:
+    def load_member_state(self, m: int, state: dict[str, Any]) -> None:
         self.q.load_member_state(m, state["q"])
         self.target.load_member_state(m, state["target"])
         self.optimizer.load_member_state(m, state["optimizer"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any, TypeGuard
 
 import numpy as np
 import torch
@@ -12,6 +13,9 @@ from torch import nn
 
 class BoxScaler(nn.Module):
     """Maps a flat Box observation to [0, 1] per dimension using the space's finite bounds."""
+
+    low: torch.Tensor
+    scale: torch.Tensor
 
     def __init__(self, space: spaces.Box):
         super().__init__()
@@ -49,20 +53,22 @@ class ScreenAndFeatures(nn.Module):
 
     def __init__(self, space: spaces.Dict, cnn: str = "small", screen_dim: int = 256):
         super().__init__()
-        channels, height, width = space["screen"].shape
+        screen, features = space["screen"], space["features"]
+        assert isinstance(screen, spaces.Box) and isinstance(features, spaces.Box)  # Doom's layout (envs/doom)
+        channels, height, width = screen.shape
         self.conv = conv_stack(channels, cnn)
         with torch.no_grad():
             flat = self.conv(torch.zeros(1, channels, height, width)).shape[1]
         self.fc = nn.Sequential(nn.Linear(flat, screen_dim), nn.ReLU())
-        self.features = BoxScaler(space["features"])
-        self.out_dim = screen_dim + int(space["features"].shape[0])
+        self.features = BoxScaler(features)
+        self.out_dim = screen_dim + int(features.shape[0])
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         screen = obs["screen"].float() * (1.0 / 255.0)
         return torch.cat([self.fc(self.conv(screen)), self.features(obs["features"].float())], dim=-1)
 
 
-def is_vector(space: spaces.Space) -> bool:
+def is_vector(space: spaces.Space[Any]) -> TypeGuard[spaces.Box]:
     """A flat Box observation: what the MLP encoder (and so DQN's replay of float vectors) takes."""
     return isinstance(space, spaces.Box) and len(space.shape) == 1
 
@@ -103,8 +109,9 @@ class ImageEncoder(nn.Module):
                 f"image observations of {height}x{width} are too small for the {cnn!r} CNN "
                 f"(it needs sides >= {MIN_IMAGE_SIDE[cnn]})"
             )
-        low, high = np.min(space.low), np.max(space.high)
-        if space.dtype == np.uint8 or not np.isfinite([low, high]).all():
+        low: np.floating[Any] | np.integer[Any] | float = np.min(space.low)
+        high: np.floating[Any] | np.integer[Any] | float = np.max(space.high)
+        if space.dtype == np.uint8 or not (np.isfinite(low) and np.isfinite(high)):
             low, high = (0.0, 255.0) if space.dtype == np.uint8 else (0.0, 1.0)
         self.offset, self.scale = float(low), 1.0 / max(float(high - low), 1e-6)
         self.conv = conv_stack(channels, cnn)
@@ -119,7 +126,8 @@ class ImageEncoder(nn.Module):
             x = x.unsqueeze(1)
         elif self.layout == "hwc":
             x = x.permute(0, 3, 1, 2)
-        return self.fc(self.conv(x))
+        features: torch.Tensor = self.fc(self.conv(x))
+        return features
 
 
 class DictEncoder(nn.Module):
@@ -137,7 +145,7 @@ class DictEncoder(nn.Module):
         return torch.cat([self.encoders[key](obs[key].float()) for key in self.keys], dim=-1)
 
 
-def obs_encoder(space: spaces.Space, cnn: str = "small") -> tuple[nn.Module, int]:
+def obs_encoder(space: spaces.Space[Any], cnn: str = "small") -> tuple[nn.Module, int]:
     """Preprocessing chosen from the observation space, never from the env's name; returns (module, output
     size). Flat Box -> BoxScaler; image Box -> ImageEncoder (CNN); Dict -> one encoder per entry (Doom's
     {"screen", "features"} keeps its own module, ScreenAndFeatures)."""
@@ -147,8 +155,8 @@ def obs_encoder(space: spaces.Space, cnn: str = "small") -> tuple[nn.Module, int
         encoder = ImageEncoder(space, cnn)
         return encoder, encoder.out_dim
     if isinstance(space, spaces.Dict) and set(space.spaces) == {"screen", "features"}:
-        encoder = ScreenAndFeatures(space, cnn)
-        return encoder, encoder.out_dim
+        screen_encoder = ScreenAndFeatures(space, cnn)
+        return screen_encoder, screen_encoder.out_dim
     if isinstance(space, spaces.Dict) and all(isinstance(s, spaces.Box) for s in space.spaces.values()):
         dict_encoder = DictEncoder(space, cnn)
         return dict_encoder, dict_encoder.out_dim
@@ -170,10 +178,11 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
 class QNetwork(nn.Module):
     """Q(s, .) for a discrete action space; 4-100-50-4 on the delivery game (Appendix C-A)."""
 
-    def __init__(self, obs_space: spaces.Space, n_actions: int, hidden: Sequence[int]):
+    def __init__(self, obs_space: spaces.Space[Any], n_actions: int, hidden: Sequence[int]):
         super().__init__()
         self.encoder, dim = obs_encoder(obs_space)
         self.head = mlp(dim, hidden, n_actions)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.head(self.encoder(obs))
+        q: torch.Tensor = self.head(self.encoder(obs))
+        return q
