@@ -97,7 +97,7 @@ class ChargingDeliveryEnv(gym.Env):
             raise ValueError("capacity, charge_amount and max_ticks must be >= 1, charge_ticks >= 0")
         self.size = size
         self.station = tuple(station)
-        self.start = tuple(start)
+        self.start = (start[0], start[1])  # a cell: two coordinates (checked above)
         self.packages = tuple(tuple(p) for p in packages)
         self.capacity = capacity
         self.charge_amount = charge_amount

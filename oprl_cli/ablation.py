@@ -18,17 +18,17 @@ import pandas as pd
 
 from oprl_cli.collect import MISSING, Cell, Collected
 from oprl_cli.stats import fmt_interval
-from oprl_cli.tracking import Tracker
+from oprl_cli.tracking import RunSource
 
 LOW_BATTERY = 9
 """Table II's "charging at low battery": a charge taken with at most this much battery left."""
 
 
-def _history_max(tracker: Tracker, run_id: str, key: str) -> float:
+def _history_max(tracker: RunSource, run_id: str, key: str) -> float:
     return max((value for _, value in tracker.metric_history(run_id, key)), default=float("nan"))
 
 
-def _greedy_charge_weights(tracker: Tracker, run_id: str, capacity: int) -> tuple[float, float]:
+def _greedy_charge_weights(tracker: RunSource, run_id: str, capacity: int) -> tuple[float, float]:
     """Mean w_charges over the greedy episodes' charges taken at battery <= LOW_BATTERY, and at full battery
     (a bump on the station: the battery after the step is the capacity and was at least capacity - 1)."""
     trace = pd.read_csv(io.StringIO(tracker.download_text(run_id, "eval_trace.csv")))  # every FINISHED run has it
@@ -44,7 +44,7 @@ def _fmt(values: list[float]) -> str:
     return fmt_interval(values) if values else MISSING
 
 
-def ablation_table(tracker: Tracker, col: Collected) -> pd.DataFrame:
+def ablation_table(tracker: RunSource, col: Collected) -> pd.DataFrame:
     """One row per ablation grid: greedy deliveries and charges, the weights at greedy charges, and the
     largest logit gap over training (mean [95% bootstrap CI] over seeds)."""
     rows = []
@@ -66,7 +66,14 @@ def ablation_table(tracker: Tracker, col: Collected) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def plot_balancer(tracker: Tracker, cells: list[Cell], path: Path, objective: str, feature: str) -> str | None:
+def _low_edge(key: str) -> float:
+    """The low edge of a bin's metric key `..._<lo>-<hi>`."""
+    low = re.match(r"-?[^-]+", key.rsplit("_", 1)[1])
+    assert low is not None  # a bin name has its edges (diagnostics._bin_name)
+    return float(low[0])
+
+
+def plot_balancer(tracker: RunSource, cells: list[Cell], path: Path, objective: str, feature: str) -> str | None:
     """Per cell (one line each, seed 0's run): ordered pairs by clause, the largest logit gap, and the weight
     of `objective` at its rewarded steps per bin of `feature`, over env steps. None when no run has them."""
     import matplotlib
@@ -86,7 +93,7 @@ def plot_balancer(tracker: Tracker, cells: list[Cell], path: Path, objective: st
         if "balancer/logit_gap_max" in history:
             axes[1].plot(*history["balancer/logit_gap_max"].T, label=label)
         bins = [k for k in history if k.startswith(f"balancer/w_{objective}/{feature}_")]
-        for key in sorted(bins, key=lambda k: float(re.match(r"-?[^-]+", k.rsplit("_", 1)[1])[0])):  # by low edge
+        for key in sorted(bins, key=_low_edge):
             axes[2].plot(*history[key].T, label=f"{label}: {key.rsplit('/', 1)[1]}")
     axes[0].set(title="Pareto-only share of the ordered pairs", xlabel="env steps")
     axes[1].set(title="largest logit gap (softmax saturates past ~20)", xlabel="env steps")

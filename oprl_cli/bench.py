@@ -29,9 +29,12 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from mlflow import MlflowClient
 
 SECTIONS = ("delivery", "population", "doom", "balancer", "tracking", "memory")
 
@@ -120,6 +123,8 @@ def delivery_cfg(sizes: Sizes, scheme: str, **overrides: Any):
 # -- OP-RL balancer ------------------------------------------------------------------------------------------
 def _filled_oprl(m: int, weight_updates: int):
     """An OP-RL scheme on charging & delivery whose buffer holds `m` synthetic trajectories."""
+    from gymnasium import spaces
+
     from oprl_cli.balance import Trajectory, make_scheme
     from oprl_cli.experiments import resolve
     from oprl_cli.registry import env_info, make_env
@@ -137,6 +142,7 @@ def _filled_oprl(m: int, weight_updates: int):
     info = env_info(make_env(cfg))
     rng = np.random.default_rng(0)
     scheme = make_scheme(cfg.scheme, info, np.random.default_rng(1))
+    assert isinstance(info.observation_space, spaces.Box)  # charging & delivery's flat state
     dim = info.observation_space.shape[0]
     for _ in range(m):
         n = int(rng.integers(5, 30))  # rewarding steps of one episode
@@ -153,7 +159,11 @@ def bench_balancer(sizes: Sizes) -> list[Figure]:
     figures, phase, ranking = [], [], []
     for m in sizes.buffer_sizes:
         returns = _filled_oprl(m, 1).buffer.return_matrix()
-        rank = _median_time(lambda r=returns: front_ranks(dominance_matrix(r)), sizes.repeats)
+
+        def ranking_of(r: np.ndarray = returns) -> np.ndarray:
+            return front_ranks(dominance_matrix(r))
+
+        rank = _median_time(ranking_of, sizes.repeats)
         times = []
         for _ in range(sizes.repeats):
             scheme = _filled_oprl(m, sizes.weight_updates)
@@ -214,7 +224,7 @@ def bench_tracking(sizes: Sizes) -> list[Figure]:
             tracker = Tracker(f"sqlite:///{Path(tmp) / 'mlflow.db'}")
             tracker.experiment_id("oprl-delivery")  # the store exists, as after the first run
             timed = _TimedClient(tracker.client)
-            tracker.client = timed
+            tracker.client = cast("MlflowClient", timed)  # duck-types it: every call goes through __getattr__
             cfg = delivery_cfg(sizes, "oprl", seed=r)
             start = time.perf_counter()
             execute(cfg, tracker, "oprl bench")

@@ -13,13 +13,17 @@ from oprl_cli.bench import Figure, Sizes, delivery_cfg
 
 # -- charging & delivery -------------------------------------------------------------------------------------
 def _raw_env_sps(cfg, steps: int, n_envs: int) -> float:
+    from gymnasium import spaces
+
     from oprl_cli.registry import make_env
     from oprl_cli.vec_env import SyncVecEnv
 
     venv = SyncVecEnv([lambda: make_env(cfg)] * n_envs)
     venv.reset(seed=0)
     rng = np.random.default_rng(0)
-    n = int(venv.envs[0].action_space.n)
+    space = venv.envs[0].action_space
+    assert isinstance(space, spaces.Discrete)  # charging & delivery's moves
+    n = int(space.n)
     actions = rng.integers(n, size=(steps // n_envs, n_envs))
     start = time.perf_counter()
     for a in actions:
@@ -107,7 +111,12 @@ def bench_delivery(sizes: Sizes) -> list[Figure]:
             notes=f"one update (batch {cfg.dqn.batch_size}) {seconds * 1000:.3f} ms median of {sizes.update_repeats}",
         )
     )
-    schemes = {"main": {}, "fixed": {"scheme.weights": (0.7, 0.3)}, "dynamic": {"scheme.delta": 9.0}, "oprl": {}}
+    schemes: dict[str, dict[str, Any]] = {
+        "main": {},
+        "fixed": {"scheme.weights": (0.7, 0.3)},
+        "dynamic": {"scheme.delta": 9.0},
+        "oprl": {},
+    }
     for scheme, extra in schemes.items():
         runs = [_trainer_sps(delivery_cfg(sizes, scheme, **extra)) for _ in range(sizes.repeats)]
         sps = [r[0] for r in runs]

@@ -35,7 +35,7 @@ from oprl_cli.names import Backend, Comparison, RuleName, SchemeName
 try:  # recent Typer vendors its own copy of click
     from typer._click.exceptions import NoArgsIsHelpError, UsageError
 except ImportError:  # pragma: no cover
-    from click.exceptions import NoArgsIsHelpError, UsageError
+    from click.exceptions import NoArgsIsHelpError, UsageError  # type: ignore[assignment]  # older Typer: click's own
 
 
 def _parse_weights(text: str) -> tuple[float, ...]:
@@ -195,6 +195,7 @@ class _ProgressLines:
 
 
 def _summary(cfg, outcome) -> None:
+    from envs.delivery import ChargingDeliveryEnv
     from oprl_cli.registry import make_env
 
     table = Table(title=f"{outcome.run_name}  (run {outcome.run_id})", show_header=True)
@@ -203,7 +204,7 @@ def _summary(cfg, outcome) -> None:
     for key, value in outcome.evaluation.metrics.items():
         table.add_row(key, f"{value:.3g}")
     env = make_env(cfg).unwrapped
-    if hasattr(env, "solve_optimal"):
+    if isinstance(env, ChargingDeliveryEnv):  # the env with an exact (DP) solver
         best, _ = env.solve_optimal()
         table.add_row(f"DP optimum ({env.objective_names[0]})", str(best))
     table.add_row("env steps / episodes", f"{outcome.env_steps} / {outcome.episodes}")
@@ -252,7 +253,7 @@ def eval_(
     console.print(table)
     if record:
         console.print(
-            f"recorded episode 1 ({len(evaluation.frames)} frames): artifact eval/episode.gif of run {run_id}"
+            f"recorded episode 1 ({len(evaluation.frames or [])} frames): artifact eval/episode.gif of run {run_id}"
         )
 
 

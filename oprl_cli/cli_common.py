@@ -8,13 +8,16 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from oprl_cli.config import ConfigError
+
+if TYPE_CHECKING:
+    from oprl_cli.tracking import Tracker
 
 app = typer.Typer(
     add_completion=False,
@@ -70,7 +73,7 @@ def _parse_weights(text: str) -> tuple[float, ...]:
         raise ConfigError(f"--weights {text!r}: expected comma-separated numbers, e.g. 0.7,0.3") from None
 
 
-def open_tracker(uri: str | None):
+def open_tracker(uri: str | None) -> Tracker:
     """The store or server of `--tracking-uri`; one line and exit 2 when it cannot be opened."""
     from oprl_cli.tracking import Tracker
 

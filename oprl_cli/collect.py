@@ -13,7 +13,7 @@ from oprl_cli.config import RunConfig
 from oprl_cli.experiments import expand
 from oprl_cli.runner import experiment_name
 from oprl_cli.stats import MISSING
-from oprl_cli.tracking import Tracker
+from oprl_cli.tracking import RunSource
 
 __all__ = ["MISSING", "Cell", "Collected", "collect"]
 RUN_COLUMNS = (
@@ -35,7 +35,9 @@ RUN_COLUMNS = (
 # --- runs in the store ---------------------------------------------------------------------------
 
 
-def runs_frame(tracker: Tracker, env: str, budget: str | None = None, status: str | None = "FINISHED") -> pd.DataFrame:
+def runs_frame(
+    tracker: RunSource, env: str, budget: str | None = None, status: str | None = "FINISHED"
+) -> pd.DataFrame:
     """One row per child run of `env`: tags, wall time, env steps/s and every `eval/` metric."""
     rows = []
     for run in tracker.search_runs(experiment_name(env)):
@@ -113,7 +115,7 @@ class Collected:
 
 
 def collect(
-    tracker: Tracker,
+    tracker: RunSource,
     env: str,
     budget: str,
     experiments: Path | None = None,

@@ -503,7 +503,7 @@ def _field_paths(cls: type, prefix: str = "") -> list[str]:
     paths = []
     for f in dataclasses.fields(cls):
         hint = typing.get_type_hints(cls)[f.name]
-        if dataclasses.is_dataclass(hint):
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
             paths.extend(_field_paths(hint, f"{prefix}{f.name}."))
         else:
             paths.append(f"{prefix}{f.name}")
@@ -545,7 +545,7 @@ def build(cls: type, data: dict[str, Any], prefix: str = "", source: str = "") -
         if key not in names:
             raise _unknown_key(path, _field_paths(RunConfig), source)
         hint = hints[key]
-        if dataclasses.is_dataclass(hint):
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
             if not isinstance(value, dict):
                 raise ConfigError(f"{source}{path}: expected a table, got {value!r}")
             kwargs[key] = build(hint, value, f"{path}.", source)

@@ -12,7 +12,7 @@ from PIL import Image, ImageDraw
 def annotate(frame: np.ndarray, lines: list[str], scale: int = 3) -> Image.Image:
     """The frame enlarged `scale` times (nearest), with a text band of `lines` above it."""
     image = Image.fromarray(np.asarray(frame, dtype=np.uint8)).convert("RGB")
-    image = image.resize((image.width * scale, image.height * scale), Image.NEAREST)
+    image = image.resize((image.width * scale, image.height * scale), Image.Resampling.NEAREST)
     band = 14 * len(lines) + 6
     canvas = Image.new("RGB", (image.width, image.height + band), (0, 0, 0))
     canvas.paste(image, (0, band))

@@ -378,5 +378,6 @@ def evaluate_run(
     if record:
         from oprl_cli.recording import episode_gif
 
+        assert evaluation.frames is not None  # evaluate(record=True) records them
         handle.log_bytes(episode_gif(evaluation.frames, evaluation.trace, info.objective_names), "eval/episode.gif")
     return cfg, evaluation, run

@@ -280,8 +280,9 @@ class LocalBackend:
                         slots.remove(slot)
                         yield from self._died(queue.pop(0), slot.proc.exitcode)
                 busy = {s.conn: s for s in slots if s.payload is not None}
-                for conn in mp_connection.wait(list(busy), timeout=0.2):
-                    slot = busy[conn]
+                for ready in mp_connection.wait(list(busy), timeout=0.2):
+                    slot = busy[ready]
+                    conn = slot.conn
                     try:
                         while conn.poll():
                             message = conn.recv()
@@ -294,6 +295,7 @@ class LocalBackend:
                         slot.proc.join()
                         slots.remove(slot)
                         conn.close()
+                        assert slot.payload is not None  # busy: cleared only by its result, which breaks out
                         yield from self._died(slot.payload, slot.proc.exitcode)
                 if interrupted and time.monotonic() > deadline:
                     for slot in slots:
@@ -402,12 +404,12 @@ class RayBackend:
         ray = _import_ray()
         self.address = address or os.environ.get("RAY_ADDRESS") or None
         self.cpus_per_child = cpus_per_child
-        local_store = tracking_uri is not None and not is_remote(tracking_uri)
+        local_store = tracking_uri if tracking_uri is not None and not is_remote(tracking_uri) else None
         if self.address and self.address not in ("local", "auto"):
             hostport = self.address.removeprefix("ray://")
             host, _, port = hostport.rpartition(":")
-            if local_store and (self.address.startswith("ray://") or not _is_this_machine(host)):
-                raise ConfigError(self._local_store_message(tracking_uri))
+            if local_store is not None and (self.address.startswith("ray://") or not _is_this_machine(host)):
+                raise ConfigError(self._local_store_message(local_store))
             try:
                 socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
             except (OSError, ValueError) as exc:
@@ -432,9 +434,9 @@ class RayBackend:
         self.ray = ray
         nodes = [n for n in ray.nodes() if n.get("Alive")]
         self.nodes = len(nodes)
-        if local_store and len({n["NodeManagerAddress"] for n in nodes}) > 1:
+        if local_store is not None and len({n["NodeManagerAddress"] for n in nodes}) > 1:
             self.close()
-            raise ConfigError(self._local_store_message(tracking_uri))
+            raise ConfigError(self._local_store_message(local_store))
         cpus = ray.cluster_resources().get("CPU", 0.0)
         self.workers = max(1, int(cpus // cpus_per_child))
         self.info = {

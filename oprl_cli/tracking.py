@@ -21,7 +21,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 from urllib.parse import quote, urlparse
 
 import torch
@@ -152,6 +152,24 @@ def git_commit() -> str:
         return "unknown"
 
 
+class RunSource(Protocol):
+    """The reads the table builders make: a `Tracker`, or an exported archive (`archive.Archive`)."""
+
+    uri: str
+
+    def find_experiment(self, name: str) -> str | None: ...
+
+    def search_runs(self, experiment: str, filter_string: str = "") -> list[Any]: ...
+
+    def download_text(self, run_id: str, path: str) -> str: ...
+
+    def download_torch(self, run_id: str, path: str) -> Any: ...
+
+    def metric_keys(self, run_id: str) -> list[str]: ...
+
+    def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]: ...
+
+
 class Tracker:
     """A client bound to one tracking URI."""
 
@@ -187,6 +205,7 @@ class Tracker:
                 return self.client.create_experiment(name, artifact_location=location, tags=tags)
             except MlflowException:  # created concurrently by another process
                 exp = self.client.get_experiment_by_name(name)
+                assert exp is not None  # (it exists now)
         for key, value in tags.items():
             if exp.tags.get(key) != value:
                 self.client.set_experiment_tag(exp.experiment_id, key, value)
@@ -242,7 +261,8 @@ class Tracker:
         exp = self.client.get_experiment_by_name(experiment)
         if exp is None:
             return []
-        out, token = [], None
+        out: list[Any] = []
+        token: str | None = None
         while True:  # servers cap a page (1,000 runs on a tracking server), so follow the page tokens
             page = self.client.search_runs([exp.experiment_id], filter_string, max_results=1000, page_token=token)
             out.extend(page)

@@ -111,7 +111,7 @@ class DoomDefendLineAcidEnv(gym.Env):
         self.privileged = privileged
         self.cfg_path = build(self.scenario, Path(cache_dir) if cache_dir else None)
 
-        self.action_space = spaces.Discrete(len(ACTIONS))
+        self.action_space: spaces.Discrete = spaces.Discrete(len(ACTIONS))
         self.observation_space = spaces.Dict(
             {
                 "screen": spaces.Box(0, 255, (1, screen_size, screen_size), np.uint8),
@@ -149,7 +149,7 @@ class DoomDefendLineAcidEnv(gym.Env):
             return
         allowed = os.sched_getaffinity(0)
         try:
-            os.sched_setaffinity(0, {cpu % os.cpu_count()})
+            os.sched_setaffinity(0, {cpu % (os.cpu_count() or 1)})
             self.game.init()
         finally:
             os.sched_setaffinity(0, allowed)
@@ -188,12 +188,13 @@ class DoomDefendLineAcidEnv(gym.Env):
         game = getattr(self, "game", None)
         if game is not None:
             game.close()  # ends the engine process
-            self.game = None
+            del self.game  # (a second close() finds none)
 
     # -- helpers -------------------------------------------------------------------------------------------
     def _read_state(self) -> None:
         state = self.game.get_state()
         if state is not None:
+            assert state.game_variables is not None  # the scenario's cfg declares its game variables
             self._vars = state.game_variables
             self._screen = state.screen_buffer
             self._objects = state.objects if self.privileged else ()

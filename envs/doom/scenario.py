@@ -401,8 +401,8 @@ def textmap(s: Scenario) -> str:
     px, py = s.player_start
     thing(px, py, "1")
     for name, editor_number in (("clip", DOOMEDNUM["OprlClip"]), ("medkit", DOOMEDNUM["OprlMedkit"])):
-        for x, y in s.item_spots[name]:
-            thing(x, y, str(editor_number))
+        for item_x, item_y in s.item_spots[name]:
+            thing(item_x, item_y, str(editor_number))
     for i in range(s.monsters):
         thing(s.monster_x, (i + 1) * length / (s.monsters + 1), str(DOOMEDNUM["OprlMonsterSpawner"]), 180)
     return "\n".join(out) + "\n"

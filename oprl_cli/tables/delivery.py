@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from envs.delivery import ChargingDeliveryEnv
 from oprl_cli import paper
 from oprl_cli.ablation import ablation_table, plot_balancer
 from oprl_cli.collect import MISSING, Cell, Collected, collect
@@ -18,7 +19,7 @@ from oprl_cli.registry import make_env
 from oprl_cli.stats import fmt_interval, fmt_iqm, fmt_probability
 from oprl_cli.tables.figures import learning_curves, plot_curves
 from oprl_cli.tables.report import TableSet, provenance, run_links
-from oprl_cli.tracking import Tracker
+from oprl_cli.tracking import RunSource
 
 # --- charging & delivery: Tables I, II, the baselines, Figs. 6 and 7 --------------------------------
 
@@ -33,7 +34,9 @@ def delivery_table1(col: Collected) -> pd.DataFrame:
     for cell in col.grid("oprl"):
         rows.append(_t1_row(f"OP-RL ({cell.setting})", cell, paper.TABLE1_OPRL))
     cfg = next(iter(col.cells.values())).configs[0]
-    best, actions = make_env(cfg).unwrapped.solve_optimal()
+    env = make_env(cfg).unwrapped
+    assert isinstance(env, ChargingDeliveryEnv)  # the delivery tables' env
+    best, actions = env.solve_optimal()
     charges = _count_charges(cfg, actions)
     rows.append(
         {
@@ -61,6 +64,7 @@ def _t1_row(label: str, cell: Cell, paper_values: tuple[int, int] | None) -> dic
 
 def _count_charges(cfg: RunConfig, actions: list[int]) -> int:
     env = make_env(cfg).unwrapped
+    assert isinstance(env, ChargingDeliveryEnv)
     s, charges = env.initial_state(), 0
     for a in actions:
         s, (_, charged), *_ = env.transition(s, a)
@@ -68,7 +72,7 @@ def _count_charges(cfg: RunConfig, actions: list[int]) -> int:
     return charges
 
 
-def delivery_table2(tracker: Tracker, col: Collected) -> tuple[pd.DataFrame, str | None]:
+def delivery_table2(tracker: RunSource, col: Collected) -> tuple[pd.DataFrame, str | None]:
     """Table II: OP-RL's learned weights at each delivery and charge of its greedy episode (the
     lowest-seed OP-RL run), beside the paper's columns."""
     cells = [c for c in col.grid("oprl") if len(c.runs)]
@@ -134,7 +138,7 @@ def delivery_baselines(col: Collected) -> pd.DataFrame:
 
 
 def policy_map(
-    tracker: Tracker, run_id: str, batteries: Sequence[int], package: int = 1, charges: int = 1
+    tracker: RunSource, run_id: str, batteries: Sequence[int], package: int = 1, charges: int = 1
 ) -> np.ndarray:
     """Greedy action of a run's Q-network on every cell, per battery level: [len(batteries), size, size]."""
     from oprl_cli.trainer import build
@@ -151,7 +155,9 @@ def policy_map(
     return actions.reshape(len(batteries), d.size, d.size)
 
 
-def plot_policy_maps(tracker: Tracker, col: Collected, path: Path, batteries: Sequence[int] = (18, 10, 4)) -> list[str]:
+def plot_policy_maps(
+    tracker: RunSource, col: Collected, path: Path, batteries: Sequence[int] = (18, 10, 4)
+) -> list[str]:
     """Fig. 7 analogue: the greedy action on every cell at a few battery levels for a high-w_d and a
     high-w_c fixed scheme, the dynamic rule (delta 9) and OP-RL (each the lowest-seed run)."""
     import matplotlib
@@ -206,7 +212,7 @@ def plot_policy_maps(tracker: Tracker, col: Collected, path: Path, batteries: Se
 # --- writing ---------------------------------------------------------------------------------------
 
 
-def delivery_tables(tracker: Tracker, budget: str, out: Path, experiments: Path | None = None) -> TableSet:
+def delivery_tables(tracker: RunSource, budget: str, out: Path, experiments: Path | None = None) -> TableSet:
     col = collect(tracker, "delivery", budget, experiments)
     t2, t2_run = delivery_table2(tracker, col)
     tables = {
@@ -269,7 +275,7 @@ def delivery_tables(tracker: Tracker, budget: str, out: Path, experiments: Path 
     return TableSet("delivery", budget, tables, figures, notes, provenance(tracker, col), links=run_links(tracker, col))
 
 
-def _ablation(tracker: Tracker, baselines: Collected, experiments: Path | None) -> Collected | None:
+def _ablation(tracker: RunSource, baselines: Collected, experiments: Path | None) -> Collected | None:
     """The ablation grids' runs, when the experiments file has such grids and one that is not also a
     baseline (the ablation's all-fixes grid is the `oprl` grid) has runs."""
     try:

@@ -14,7 +14,7 @@ from oprl_cli.config import RunConfig
 from oprl_cli.stats import fmt_interval
 from oprl_cli.tables.figures import learning_curves, plot_curves
 from oprl_cli.tables.report import TableSet, provenance, run_links
-from oprl_cli.tracking import Tracker
+from oprl_cli.tracking import RunSource
 
 DOOM_OBJECTIVES = ("kills", "clips", "medkits")
 
@@ -81,7 +81,7 @@ def doom_baselines(col: Collected) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def plot_weights_vs_state(tracker: Tracker, col: Collected, path: Path) -> str:
+def plot_weights_vs_state(tracker: RunSource, col: Collected, path: Path) -> str:
     """Fig. 10 analogue: OP-RL's learned w_km, w_cc, w_cm against health (colour: ammo) along its greedy
     evaluation episodes, at the steps where that objective was rewarded (grey: every step)."""
     import matplotlib
@@ -112,7 +112,7 @@ def plot_weights_vs_state(tracker: Tracker, col: Collected, path: Path) -> str:
     return caption
 
 
-def doom_tables(tracker: Tracker, budget: str, out: Path, experiments: Path | None = None) -> TableSet:
+def doom_tables(tracker: RunSource, budget: str, out: Path, experiments: Path | None = None) -> TableSet:
     col = collect(tracker, "doom", budget, experiments)
     episodes = 20
     scripted = scripted_reference(next(iter(col.cells.values())).configs[0], episodes)

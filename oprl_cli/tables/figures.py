@@ -8,11 +8,11 @@ import numpy as np
 
 from oprl_cli.collect import Cell
 from oprl_cli.stats import band
-from oprl_cli.tracking import Tracker
+from oprl_cli.tracking import RunSource
 
 
 def learning_curves(
-    tracker: Tracker, cells: list[Cell], metric: str, bins: int = 40
+    tracker: RunSource, cells: list[Cell], metric: str, bins: int = 40
 ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Per cell: bin centres, mean over seeds of the per-seed binned metric, and its 95% bootstrap band
     (stats.band: resampled seeds, inside the metric's range)."""

@@ -16,16 +16,16 @@ from oprl_cli.registry import env_info, make_env
 from oprl_cli.stats import fmt_interval
 from oprl_cli.tables.figures import learning_curves, plot_curves
 from oprl_cli.tables.report import TableSet, provenance, run_links
-from oprl_cli.tracking import Tracker
+from oprl_cli.tracking import RunSource
 
 
-def _last_episodes(tracker: Tracker, run_id: str, metric: str, n: int = 20) -> float:
+def _last_episodes(tracker: RunSource, run_id: str, metric: str, n: int = 20) -> float:
     """Mean of a run's last `n` training-episode values of `metric` (nan when it logged none)."""
     values = [value for _, value in tracker.metric_history(run_id, metric)][-n:]
     return float(np.mean(values)) if values else float("nan")
 
 
-def mo_baselines(tracker: Tracker, col: Collected, objectives: Sequence[str]) -> pd.DataFrame:
+def mo_baselines(tracker: RunSource, col: Collected, objectives: Sequence[str]) -> pd.DataFrame:
     """Every grid's settings: the greedy evaluation return of each objective (main first), mean [95% bootstrap CI]
     over seeds, the main objective's return over the last 20 TRAINING episodes (epsilon-greedy: a greedy
     policy can loop where the exploring one does not), the episode length and the training wall time."""
@@ -47,7 +47,7 @@ def mo_baselines(tracker: Tracker, col: Collected, objectives: Sequence[str]) ->
     return pd.DataFrame(rows)
 
 
-def mo_weights(tracker: Tracker, col: Collected, objectives: Sequence[str]) -> pd.DataFrame:
+def mo_weights(tracker: RunSource, col: Collected, objectives: Sequence[str]) -> pd.DataFrame:
     """OP-RL's learned weights along its greedy evaluation episodes: per run, the mean weight of each
     objective over all steps and over the steps where that objective was rewarded ("how much, and where")."""
     rows = []
@@ -64,7 +64,7 @@ def mo_weights(tracker: Tracker, col: Collected, objectives: Sequence[str]) -> p
 
 
 def mo_tables(
-    tracker: Tracker,
+    tracker: RunSource,
     budget: str,
     out: Path,
     experiments: Path | None = None,

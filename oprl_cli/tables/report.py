@@ -11,7 +11,7 @@ import pandas as pd
 
 from oprl_cli.collect import MISSING, Collected
 from oprl_cli.runner import experiment_name
-from oprl_cli.tracking import Tracker, compare_view, ui_command
+from oprl_cli.tracking import RunSource, compare_view, ui_command
 
 
 def render(frame: pd.DataFrame, fmt: str) -> str:
@@ -39,7 +39,7 @@ class TableSet:
     (`run_links`)."""
 
 
-def latest_sweep(tracker: Tracker, env: str, budget: str | None = None, with_children: bool = False) -> Any | None:
+def latest_sweep(tracker: RunSource, env: str, budget: str | None = None, with_children: bool = False) -> Any | None:
     """The newest sweep parent run of `env` (of `budget` if given; with child runs if asked: a rerun that
     skipped every child has none), or None."""
     runs = tracker.search_runs(experiment_name(env))
@@ -54,7 +54,7 @@ def latest_sweep(tracker: Tracker, env: str, budget: str | None = None, with_chi
     return max(sweeps, key=lambda r: r.info.start_time) if sweeps else None
 
 
-def provenance(tracker: Tracker, col: Collected) -> dict[str, str]:
+def provenance(tracker: RunSource, col: Collected) -> dict[str, str]:
     sweep = latest_sweep(tracker, col.env, col.budget)
     commits = sorted(
         {
@@ -65,9 +65,10 @@ def provenance(tracker: Tracker, col: Collected) -> dict[str, str]:
     )
     seeds = sorted({int(s) for c in col.cells.values() for s in c.runs["seed"]} if col.cells else set())
     exported = getattr(tracker, "exported", None)  # an archive (oprl_cli/archive.py): its tables are reproducible
+    exported_from = getattr(tracker, "exported_from", None)
     return {
         "tracking store": tracker.uri,
-        **({"exported from": f"{tracker.exported_from} at {exported}"} if exported else {}),
+        **({"exported from": f"{exported_from} at {exported}"} if exported else {}),
         "budget": col.budget,
         "latest sweep run": sweep.info.run_id if sweep else MISSING,
         "git commits of the runs": ", ".join(commits) or MISSING,
@@ -78,7 +79,7 @@ def provenance(tracker: Tracker, col: Collected) -> dict[str, str]:
     }
 
 
-def run_links(tracker: Tracker, col: Collected) -> list[str]:
+def run_links(tracker: RunSource, col: Collected) -> list[str]:
     """The README's section of links, one per (grid, setting) with runs: MLflow's compare view of those runs,
     served by `mlflow ui` on the store they are in (for an archive: the store it was exported from)."""
 
