@@ -3,7 +3,8 @@
 # with delta 9, OP-RL), 3 seeds each, at the medium budget (100,000 env steps a run, where main-only and
 # eq. (10) have converged), tracked in ./mlruns/, then its tables and figures in results/first-look/.
 # The whole grid: `oprl compare baselines --budget paper` (results/delivery/ comes from that budget).
-# `make test`: lint and the test suite. Both set up .venv first, from requirements.lock.
+# `make test`: lint, the type check (mypy: the package, strict on balance/learners/trainer) and the test
+# suite. Both set up .venv first, from requirements.lock.
 # `make lock`: re-resolve requirements.lock from pyproject.toml (+ constraints.txt) after a dependency change.
 # `make fresh-clone-check`: clone HEAD into a temporary folder and run `make test` there from nothing.
 # `make browser-check`: the runs view of make run's store in a real headless browser (needs chromium).
@@ -36,10 +37,12 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check oprl_cli envs tests
+	$(BIN)/mypy
 	$(BIN)/pytest -q --durations=10
 
 lint: $(STAMP)
 	$(BIN)/ruff check oprl_cli envs tests
+	$(BIN)/mypy
 	$(BIN)/ruff format --check oprl_cli envs tests
 
 # Resolved for these machines (CPython 3.11, Linux x86_64, glibc 2.28+) with every extra, hashes of
