@@ -114,7 +114,7 @@ class ChargingDeliveryEnv(gym.Env):
         check_settings(size, station, start, packages, capacity, charge_amount, charge_ticks, max_ticks)
         self.size = size
         self.station = tuple(station)
-        self.start = tuple(start)
+        self.start = (start[0], start[1])  # a cell: two coordinates (checked above)
         self.packages = tuple(tuple(p) for p in packages)
         self.capacity = capacity
         self.charge_amount = charge_amount
