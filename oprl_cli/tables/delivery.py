@@ -255,16 +255,17 @@ def delivery_tables(tracker: RunSource, budget: str, out: Path, experiments: Pat
             ablation_table(tracker, ablation),
         )
         notes += ablation.notes
+    balancer_cells = col.grid("oprl") + (list(ablation.cells.values()) if ablation else [])
     balanced = plot_balancer(
         tracker,
-        col.grid("oprl") + (list(ablation.cells.values()) if ablation else []),
+        balancer_cells,
         out / "balancer.png",
         "charges",
         "battery",
     )
     contrasted = plot_contrasts(
         tracker,
-        col.grid("oprl") + (list(ablation.cells.values()) if ablation else []),
+        balancer_cells,
         out / "clauses.png",
         "charges",
         "battery",
