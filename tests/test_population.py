@@ -94,3 +94,29 @@ def test_population_keys_group_what_can_share_stacked_networks():
     assert population_key(tiny(**{"dqn.hidden": [32]})) != population_key(a)
     with pytest.raises(ValueError, match="dqn.hidden"):
         train_population([MemberSpec(a), MemberSpec(tiny(**{"dqn.hidden": [32]}))])
+
+
+def test_stacked_q_gradients_land_in_flat_grad_bit_for_bit():
+    """BatchedQ's layers are leaf views of `flat`; their gradients must be exactly those of slicing `flat`
+    inside the graph, written into `flat.grad` (what Adam and the per-member clipping read), zeroed in
+    place step after step, and Adam's in-place update must reach the layers the next forward uses."""
+    from gymnasium import spaces
+
+    from oprl_cli.learners.batched import BatchedQ, MemberAdam, stacked_mlp
+    from oprl_cli.learners.networks import QNetwork
+
+    torch.manual_seed(0)
+    space = spaces.Box(np.zeros(4, np.float32), np.full(4, 20, np.float32))
+    q = BatchedQ([QNetwork(space, 4, [100, 50]) for _ in range(5)])
+    opt = MemberAdam([q.flat], torch.full((5,), 1e-2))
+    x = torch.rand(5, 64, 4) * 20
+    for _ in range(3):
+        reference = q.flat.detach().clone().requires_grad_(True)
+        (stacked_mlp((x - q.low) * q.scale, q.layers(reference)) ** 2).sum().backward()
+        opt.zero_grad()
+        (q(x) ** 2).sum().backward()
+        assert q.flat.grad is not None and reference.grad is not None
+        assert torch.equal(q.flat.grad, reference.grad) and q.flat.grad.abs().max() > 0
+        before = q(x).detach()
+        opt.step(torch.ones(5, dtype=torch.bool))
+        assert not torch.equal(q(x).detach(), before)  # the leaves see the step
