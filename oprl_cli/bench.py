@@ -12,7 +12,8 @@ Every figure is the median of `repeats` runs with its spread (min-max). Sections
 - tracking: the share of a quick run's wall time spent in MLflow calls;
 - memory: peak resident memory of a quick run and of a sweep worker.
 Results go to `<out>/bench.json`, `<out>/README.md`, and an MLflow run of experiment `oprl-bench`.
-The delivery and doom sections live in bench_envs.py, the population section in bench_population.py.
+The delivery and doom sections live in bench_envs.py, the population section in bench_population.py;
+what they share (Figure, Sizes) in bench_base.py.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import json
 import os
 import platform
 import resource
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -33,91 +33,14 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
+from oprl_cli.bench_base import Figure, Sizes, delivery_cfg, median_time
+from oprl_cli.bench_envs import bench_delivery, bench_doom
+from oprl_cli.bench_population import bench_population
+
 if TYPE_CHECKING:
     from mlflow import MlflowClient
 
 SECTIONS = ("delivery", "population", "doom", "balancer", "tracking", "memory")
-
-
-@dataclass
-class Figure:
-    section: str
-    name: str
-    unit: str
-    values: list[float]
-    limit: str = ""
-    """What the figure is measured against (the ratio's denominator), when it has one."""
-    limit_value: float | None = None
-    notes: str = ""
-
-    @property
-    def median(self) -> float:
-        return float(statistics.median(self.values))
-
-    @property
-    def ratio(self) -> float | None:
-        return self.median / self.limit_value if self.limit_value else None
-
-    def row(self) -> dict[str, Any]:
-        return {
-            "section": self.section,
-            "figure": self.name,
-            "median": round(self.median, 4),
-            "min": round(min(self.values), 4),
-            "max": round(max(self.values), 4),
-            "unit": self.unit,
-            "repeats": len(self.values),
-            "against": self.limit,
-            "limit": None if self.limit_value is None else round(self.limit_value, 4),
-            "ratio": None if self.ratio is None else round(self.ratio, 3),
-            "notes": self.notes,
-        }
-
-
-@dataclass
-class Sizes:
-    """How much each measurement does (`quick` keeps the whole bench to a couple of minutes)."""
-
-    repeats: int = 3
-    env_steps: int = 20_000
-    train_steps: int = 20_000
-    doom_env_steps: int = 5_000
-    doom_train_steps: int = 40_000
-    update_repeats: int = 200
-    buffer_sizes: tuple[int, ...] = (100, 300, 1000, 3000)
-    weight_updates: int = 200
-    """Bradley-Terry steps per WeightUpdate phase (delivery's setting in experiments.toml)."""
-    population_steps: int = 6_000
-    """Env steps per member in the population section (learning starts at 1,000)."""
-
-    @classmethod
-    def quick(cls) -> Sizes:
-        return cls(
-            repeats=3,
-            env_steps=5_000,
-            train_steps=5_000,
-            doom_env_steps=2_000,
-            doom_train_steps=8_000,
-            update_repeats=50,
-            buffer_sizes=(100, 300, 1000, 3000),
-            weight_updates=20,
-            population_steps=2_000,
-        )
-
-
-def _median_time(fn: Callable[[], Any], repeats: int) -> list[float]:
-    out = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - start)
-    return out
-
-
-def delivery_cfg(sizes: Sizes, scheme: str, **overrides: Any):
-    from oprl_cli.experiments import resolve
-
-    return resolve("delivery", "quick", {"scheme.name": scheme, "total_steps": sizes.train_steps, **overrides})
 
 
 # -- OP-RL balancer ------------------------------------------------------------------------------------------
@@ -126,8 +49,9 @@ def _filled_oprl(m: int, weight_updates: int):
     from gymnasium import spaces
 
     from oprl_cli.balance import Trajectory, make_scheme
+    from oprl_cli.env_info import env_info
     from oprl_cli.experiments import resolve
-    from oprl_cli.registry import env_info, make_env
+    from oprl_cli.registry import make_env
 
     cfg = resolve(
         "delivery",
@@ -163,7 +87,7 @@ def bench_balancer(sizes: Sizes) -> list[Figure]:
         def ranking_of(r: np.ndarray = returns) -> np.ndarray:
             return front_ranks(dominance_matrix(r))
 
-        rank = _median_time(ranking_of, sizes.repeats)
+        rank = median_time(ranking_of, sizes.repeats)
         times = []
         for _ in range(sizes.repeats):
             scheme = _filled_oprl(m, sizes.weight_updates)
@@ -275,24 +199,6 @@ def bench_memory(sizes: Sizes) -> list[Figure]:
             notes="6 eq. (10) children on 2 workers; the largest of these is the worker's peak",
         ),
     ]
-
-
-def bench_delivery(sizes: Sizes) -> list[Figure]:
-    from oprl_cli.bench_envs import bench_delivery as bench
-
-    return bench(sizes)
-
-
-def bench_doom(sizes: Sizes) -> list[Figure]:
-    from oprl_cli.bench_envs import bench_doom as bench
-
-    return bench(sizes)
-
-
-def bench_population(sizes: Sizes) -> list[Figure]:
-    from oprl_cli.bench_population import bench_population as bench
-
-    return bench(sizes)
 
 
 BENCHES = {

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from oprl_cli.bench import Figure, Sizes, delivery_cfg
+from oprl_cli.bench_base import Figure, Sizes, delivery_cfg
 
 
 # -- charging & delivery -------------------------------------------------------------------------------------

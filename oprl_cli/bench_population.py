@@ -13,7 +13,7 @@ import json
 import subprocess
 import sys
 
-from oprl_cli.bench import Figure, Sizes
+from oprl_cli.bench_base import Figure, Sizes
 
 POPULATIONS = (1, 8, 45)
 

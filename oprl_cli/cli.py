@@ -406,7 +406,8 @@ def bench(
 
     Example: oprl bench --quick --only population
     """
-    from oprl_cli.bench import SECTIONS, Sizes, metric_key, run, write
+    from oprl_cli.bench import SECTIONS, metric_key, run, write
+    from oprl_cli.bench_base import Sizes
 
     sections = list(dict.fromkeys(only or SECTIONS))
     for name in sections:

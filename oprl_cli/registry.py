@@ -5,16 +5,16 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any
 
 import gymnasium as gym
-import numpy as np
 
 import envs  # noqa: F401  (registers the oprl/* ids, also in spawned workers)
 from envs import mo
-
-if TYPE_CHECKING:
-    from oprl_cli.config import RunConfig
+from oprl_cli.balance.rules import RULES
+from oprl_cli.config import ConfigError, RunConfig
+from oprl_cli.env_info import EnvInfo, check_weights, env_info
+from oprl_cli.learners.networks import is_vector, obs_encoder
 
 
 class EnvStartError(RuntimeError):
@@ -39,18 +39,6 @@ ENV_SPECS: dict[str, EnvSpec] = {
 }
 
 
-class EnvInfo(NamedTuple):
-    """What schemes and learners need to know about an environment (MO-Gymnasium conventions)."""
-
-    observation_space: gym.Space
-    action_space: gym.Space
-    reward_dim: int
-    objective_names: tuple[str, ...]
-    feature_names: tuple[str, ...]
-    state_feature: str | None = None
-    """The feature OP-RL's learned weights are shown against (`balance/diagnostics.py`), if the env names one."""
-
-
 def settings_field(env: str) -> str:
     """The RunConfig field holding `env`'s constructor settings."""
     return "mo" if mo.is_mo(env) else ENV_SPECS[env].settings_field
@@ -67,28 +55,9 @@ def make_env(cfg: RunConfig, render_mode: str | None = None) -> gym.Env:
     return gym.make(ENV_SPECS[cfg.env].gym_id, disable_env_checker=True, **kwargs)
 
 
-def _attr(env: gym.Env, name: str, default: Any) -> Any:
-    """An attribute of the outermost wrapper that has it, else of the base env (Gymnasium 1.x wrappers do
-    not forward attribute access)."""
-    try:
-        return env.get_wrapper_attr(name)
-    except AttributeError:
-        return default
-
-
-def env_info(env: gym.Env) -> EnvInfo:
-    dim = int(_attr(env, "reward_dim", 0))
-    names = tuple(_attr(env, "objective_names", None) or (f"obj{i}" for i in range(dim)))
-    features = tuple(_attr(env, "feature_names", ()))
-    state = _attr(env, "state_feature", None)
-    return EnvInfo(env.observation_space, env.action_space, dim, names, features, state)
-
-
 @functools.lru_cache(maxsize=32)
 def probe(env: str) -> EnvInfo:
     """Build `env` once with default settings and read its spaces (ConfigError when it cannot be built)."""
-    from oprl_cli.config import RunConfig
-
     built = make_checked(RunConfig(env=env))
     info = env_info(built)
     built.close()
@@ -98,26 +67,14 @@ def probe(env: str) -> EnvInfo:
 def mo_auto_settings(env: str) -> dict[str, Any]:
     """The learner an `mo:` env's spaces call for (Sec. VI: DQN on vector states, A2C on screens): DQN for a
     flat vector observation, A2C with 8 envs for images or Dicts (check_config refuses what neither handles)."""
-    from oprl_cli.learners.networks import is_vector
-
     if is_vector(probe(env).observation_space):
         return {"learner": "dqn", "eval_episodes": 5}
     return {"learner": "a2c", "n_envs": 8, "eval_episodes": 5}
 
 
-def feature(obs: Any, info: EnvInfo, name: str) -> Any:
-    """Column `name` of a batch of observations (a flat vector, or the `features` entry of a Dict)."""
-    if name not in info.feature_names:
-        raise KeyError(f"the environment has no feature {name!r}; it has {', '.join(info.feature_names)}")
-    vec = obs["features"] if isinstance(obs, dict) else obs
-    return vec[..., info.feature_names.index(name)]
-
-
 def make_checked(cfg: RunConfig) -> gym.Env:
     """make_env, with every way it can fail turned into one line: a ConfigError for what the user can fix in
     the settings or the install, an EnvStartError for an engine that fails to start."""
-    from oprl_cli.config import ConfigError
-
     try:
         return make_env(cfg)
     except gym.error.Error as exc:  # an unknown or unregistered id (NameNotFound, VersionNotFound, ...)
@@ -143,8 +100,6 @@ def make_checked(cfg: RunConfig) -> gym.Env:
 
 def check_config(cfg: RunConfig) -> EnvInfo:
     """Checks that need the environment itself: it builds, and fixed weights match its objectives."""
-    from oprl_cli.config import ConfigError
-
     env = make_checked(cfg)
     info = env_info(env)
     env.close()
@@ -153,8 +108,6 @@ def check_config(cfg: RunConfig) -> EnvInfo:
             f"env {cfg.env!r} has a {type(info.action_space).__name__} action space {info.action_space}; oprl's "
             "learners (DQN, A2C) need Discrete actions: continuous actions are not supported yet"
         )
-    from oprl_cli.learners.networks import is_vector, obs_encoder
-
     try:
         obs_encoder(info.observation_space, cfg.a2c.cnn)
     except ValueError as exc:
@@ -162,8 +115,7 @@ def check_config(cfg: RunConfig) -> EnvInfo:
     if cfg.scheme.name == "fixed":
         check_weights(cfg.scheme.weights, info)
     if cfg.scheme.name == "dynamic":
-        needs = {"eq10": ("battery",), "eq11": ("health",), "eq12": ("health", "ammo")}[cfg.scheme.rule]
-        missing = [n for n in needs if n not in info.feature_names]
+        missing = [n for n in RULES[cfg.scheme.rule].reads if n not in info.feature_names]
         if missing:
             raise ConfigError(
                 f"scheme.rule: {cfg.scheme.rule} reads the feature(s) {', '.join(missing)}, which env {cfg.env!r} "
@@ -172,16 +124,3 @@ def check_config(cfg: RunConfig) -> EnvInfo:
     if cfg.learner == "dqn" and not is_vector(info.observation_space):
         raise ConfigError(f"learner: dqn needs a flat vector observation; env {cfg.env!r} has images: use a2c")
     return info
-
-
-def check_weights(weights: tuple[float, ...], info: EnvInfo) -> None:
-    """Fixed weights must give one finite number per objective."""
-    from oprl_cli.config import ConfigError
-
-    if len(weights) != info.reward_dim:
-        raise ConfigError(
-            f"scheme.weights: got {len(weights)} weights {list(weights)}, the env has {info.reward_dim} "
-            f"objectives ({', '.join(info.objective_names)})"
-        )
-    if not np.all(np.isfinite(weights)):
-        raise ConfigError(f"scheme.weights: must be finite numbers, got {list(weights)}")

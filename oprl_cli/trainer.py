@@ -26,11 +26,12 @@ from gymnasium import spaces
 from oprl_cli import obs as obs_util
 from oprl_cli.balance import RewardScheme, Trajectory, has_network, make_scheme
 from oprl_cli.config import RunConfig
+from oprl_cli.env_info import EnvInfo, env_info
 from oprl_cli.learners.a2c import A2C
 from oprl_cli.learners.base import Learner, SingleMember, first_bad_parameter
 from oprl_cli.learners.dqn import DQN, DQNMember
 from oprl_cli.learners.networks import QNetwork
-from oprl_cli.registry import EnvInfo, env_info, make_env
+from oprl_cli.registry import make_env
 from oprl_cli.vec_env import make_vec_env
 
 LogFn = Callable[[dict[str, float], int], None]
@@ -488,6 +489,7 @@ def _report(mem: _Member, learner: Learner, names: tuple[str, ...], clock: _Cloc
         metrics = {k: float(np.mean(v)) for k, v in mem.window.items()}
         metrics.update(learner.log_extras(mem.index, mem.env_steps))
         metrics["perf/sps"] = (mem.env_steps - mem.last_log_steps) / max(now - mem.last_log_time, 1e-9)
+        metrics["perf/env_workers"] = float(mem.venv.live_workers())
         metrics.update(clock.shares())
         mem.log(metrics, mem.env_steps)
         mem.window = {}

@@ -48,6 +48,10 @@ class SyncVecEnv:
         self.envs = [fn() for fn in env_fns]
         self.num_envs = len(self.envs)
 
+    def live_workers(self) -> int:
+        """Env worker processes alive (none: these envs step in this process)."""
+        return 0
+
     def reset(self, seed: int) -> tuple[obs_util.Obs, list[dict[str, Any]]]:
         results = [env.reset(seed=seed + i) for i, env in enumerate(self.envs)]
         return obs_util.stack([o for o, _ in results]), [i for _, i in results]
@@ -155,6 +159,10 @@ class ProcVecEnv:
             child.close()
             self.remotes.append(remote)
             self.procs.append(proc)
+
+    def live_workers(self) -> int:
+        """Env worker processes of this vector env that are alive (`perf/env_workers`)."""
+        return sum(proc.is_alive() for proc in self.procs)
 
     def reset(self, seed: int) -> tuple[Any, list[dict[str, Any]]]:
         for remote in self.remotes:

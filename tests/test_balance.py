@@ -8,7 +8,7 @@ from gymnasium import spaces
 from oprl_cli.balance import Trajectory, make_scheme
 from oprl_cli.balance.buffer import TrajectoryBuffer
 from oprl_cli.config import OPRLConfig, SchemeConfig
-from oprl_cli.registry import EnvInfo
+from oprl_cli.env_info import EnvInfo
 
 DELIVERY = EnvInfo(
     spaces.Box(np.array([0, 0, -1, 0], np.float32), np.array([24, 20, 24, 100], np.float32)),
@@ -150,7 +150,7 @@ def test_the_balancer_alone_recovers_charging_at_low_battery_from_scripted_traje
     ranks the farmers low, so one WeightUpdate must weight a charge at low battery well above a charge at
     full battery (the paper's Table II pattern), deliveries near 1, with bounded logit gaps."""
     from envs.delivery import ChargingDeliveryEnv
-    from oprl_cli.registry import env_info
+    from oprl_cli.env_info import env_info
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)

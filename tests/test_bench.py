@@ -6,7 +6,7 @@ import pytest
 from conftest import oprl_cli
 from mlflow.tracking import MlflowClient
 
-from oprl_cli.bench import Sizes
+from oprl_cli.bench_base import Sizes
 
 
 def test_bench_writes_json_markdown_and_an_mlflow_run(tmp_path, store):

@@ -196,3 +196,15 @@ def test_a_stored_config_without_a_newer_setting_keeps_the_behaviour_it_ran_with
     old = from_toml(tomli_w.dumps(data))
     assert old.scheme.oprl.policy_waits is False and old.config_hash == "427b4de5ad0c179e"
     assert from_toml(cfg.to_toml()) == cfg
+
+
+def test_each_dynamic_rule_is_registered_once_and_the_cli_names_the_same_rules():
+    """balance/rules.py's RULES holds every rule with the features it reads (registry.check_config reads
+    them from there); names.RuleName, which the CLI lists and Typer validates, must name the same rules."""
+    from oprl_cli.balance.rules import RULES
+    from oprl_cli.names import DYNAMIC_RULES
+
+    assert tuple(RULES) == DYNAMIC_RULES
+    assert RULES["eq10"].reads == ("battery",) and RULES["eq12"].reads == ("health", "ammo")
+    with pytest.raises(ConfigError, match="eq11 reads the feature.s. health, which env 'delivery' does not have"):
+        resolve("delivery", "quick", {"scheme.name": "dynamic", "scheme.rule": "eq11"}, EXPERIMENTS)

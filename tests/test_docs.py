@@ -56,3 +56,17 @@ def test_imports_go_one_way_config_below_registry_below_experiments():
     assert not config & {"oprl_cli.registry", "oprl_cli.experiments"}, config
     assert "oprl_cli.experiments" not in registry, registry
     assert {"oprl_cli.config", "oprl_cli.registry"} <= imported_modules(pkg / "experiments.py")
+
+
+def test_schemes_and_learners_read_env_info_not_the_registry():
+    """ARCHITECTURE.md, Rooms: balance/ and learners/ read `env_info.py` (EnvInfo, features); the registry
+    sits above them (it reads balance/rules.py's RULES and learners/networks.py), so no import of it
+    from below, not even inside a function, except `oprl clauses`' probe (balance/probe.py builds an env)."""
+    pkg = ROOT / "oprl_cli"
+    for path in sorted([*(pkg / "balance").glob("*.py"), *(pkg / "learners").glob("*.py"), pkg / "env_info.py"]):
+        if path.name == "probe.py":
+            continue
+        assert "oprl_cli.registry" not in imported_modules(path), path.name
+    assert {"oprl_cli.balance.rules", "oprl_cli.env_info"} <= imported_modules(pkg / "registry.py")
+    for section in ("bench_envs.py", "bench_population.py", "bench_base.py"):  # bench.py sits above them
+        assert "oprl_cli.bench" not in imported_modules(pkg / section), section

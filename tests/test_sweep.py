@@ -195,7 +195,9 @@ def test_the_papers_doom_grid_expands_to_14_settings_times_3_seeds():
 
 def test_a_doom_sweep_runs_children_that_start_their_own_env_workers(tmp_path):
     """Sweep workers are processes: each Doom child runs in one of its own and starts its env workers there
-    (env_workers = 2; unpinned, since two children share the machine: LocalBackend pins only with one worker)."""
+    (env_workers = 2; unpinned, since two children share the machine: LocalBackend pins only with one worker):
+    two distinct sweep worker pids, and each child's `perf/env_workers` (its live env worker processes,
+    counted by the loop at each log) is 2 all along."""
     data = tomllib.loads(EXPERIMENTS.read_text())
     data["doom"]["seeds"] = [0]
     data["doom"]["defaults"].update({"n_envs": 4, "env_workers": 2, "a2c.n_steps": 5, "eval_episodes": 1})
@@ -211,3 +213,7 @@ def test_a_doom_sweep_runs_children_that_start_their_own_env_workers(tmp_path):
     pids = {run.data.tags["pid"] for run in runs}
     assert len(pids) == 2 and str(os.getpid()) not in pids  # two worker processes, not this one
     assert all(run.data.params["env_workers"] == "2" and run.data.params["n_envs"] == "4" for run in runs)
+    client = MlflowClient(tracker.uri)
+    for run in runs:  # each child's own env worker processes were alive at every log of its loop
+        alive = [m.value for m in client.get_metric_history(run.info.run_id, "perf/env_workers")]
+        assert alive and set(alive) == {2.0}, (run.info.run_name, alive)

@@ -8,9 +8,9 @@ import numpy as np
 import torch
 
 from oprl_cli.balance.base import RewardScheme, Trajectory
-from oprl_cli.balance.rules import DYNAMIC_RULES, DynamicRule, FixedWeights, main_only
+from oprl_cli.balance.rules import RULES, DynamicRule, FixedWeights, main_only
 from oprl_cli.config import SchemeConfig
-from oprl_cli.registry import EnvInfo, check_weights, feature
+from oprl_cli.env_info import EnvInfo, check_weights, feature
 
 __all__ = ["RewardScheme", "Trajectory", "make_scheme"]
 
@@ -23,7 +23,7 @@ def make_scheme(cfg: SchemeConfig, info: EnvInfo, rng: np.random.Generator) -> R
         return FixedWeights(cfg.weights)
     if cfg.name == "dynamic":
         return DynamicRule(
-            DYNAMIC_RULES[cfg.rule](cfg.delta, cfg.m), lambda obs, name: feature(obs, info, name), info.reward_dim
+            RULES[cfg.rule].factory(cfg.delta, cfg.m), lambda obs, name: feature(obs, info, name), info.reward_dim
         )
     if cfg.name == "oprl":
         from oprl_cli.balance.oprl import OPRL

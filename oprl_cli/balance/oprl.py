@@ -29,7 +29,7 @@ from oprl_cli.balance.op_pareto import by_absolute_clause
 from oprl_cli.balance.preference import fit
 from oprl_cli.balance.weight_net import WeightNet
 from oprl_cli.config import OPRLConfig
-from oprl_cli.registry import EnvInfo
+from oprl_cli.env_info import EnvInfo
 
 
 class OPRL(RewardScheme):

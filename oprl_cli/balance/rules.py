@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 
@@ -85,5 +86,22 @@ def eq12(delta: float, m: float = 1.0) -> Callable[[Callable[[str], torch.Tensor
     return rule
 
 
-DYNAMIC_RULES = {"eq10": eq10, "eq11": eq11, "eq12": eq12}
-"""name -> rule factory `(delta, m) -> rule`; eq. (10) reads "battery", eqs. (11)-(12) "health" and "ammo"."""
+Rule = Callable[[Callable[[str], torch.Tensor]], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class RuleSpec:
+    """A dynamic rule, registered once: its factory `(delta, m) -> rule` and the state features it reads
+    (registry.check_config refuses an env that lacks one)."""
+
+    factory: Callable[[float, float], Rule]
+    reads: tuple[str, ...]
+
+
+RULES: dict[str, RuleSpec] = {
+    "eq10": RuleSpec(eq10, ("battery",)),
+    "eq11": RuleSpec(eq11, ("health",)),
+    "eq12": RuleSpec(eq12, ("health", "ammo")),
+}
+"""Every dynamic rule by the name `scheme.rule` takes; names.RuleName lists the same names for the CLI
+(tests/test_config.py checks that they agree)."""

@@ -20,8 +20,8 @@ from torch.nn import functional as F
 from oprl_cli import obs as obs_util
 from oprl_cli.balance.base import RewardScheme
 from oprl_cli.config import A2CConfig
+from oprl_cli.env_info import EnvInfo
 from oprl_cli.learners.networks import obs_encoder
-from oprl_cli.registry import EnvInfo
 from oprl_cli.vec_env import StepBatch, step_ticks
 
 State = tuple[torch.Tensor, torch.Tensor]

@@ -21,10 +21,10 @@ from torch.nn import functional as F
 from oprl_cli.balance.base import RewardScheme
 from oprl_cli.buffers import ReplayBuffer, ReplaySamples
 from oprl_cli.config import DQNConfig
+from oprl_cli.env_info import EnvInfo
 from oprl_cli.learners.base import first_bad_parameter
 from oprl_cli.learners.batched import BatchedQ, MemberAdam, StackedWeightNets, clip_member_grads, stackable_weight_net
 from oprl_cli.learners.networks import QNetwork
-from oprl_cli.registry import EnvInfo
 from oprl_cli.vec_env import StepBatch, step_ticks
 
 SHARED = ("buffer_size", "batch_size", "hidden")

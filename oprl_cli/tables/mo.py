@@ -12,7 +12,8 @@ import numpy as np
 import pandas as pd
 
 from oprl_cli.collect import MISSING, Collected, collect
-from oprl_cli.registry import env_info, make_env
+from oprl_cli.env_info import env_info
+from oprl_cli.registry import make_env
 from oprl_cli.stats import fmt_interval
 from oprl_cli.tables.figures import learning_curves, plot_curves
 from oprl_cli.tables.report import TableSet, provenance, run_links
