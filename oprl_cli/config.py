@@ -37,8 +37,8 @@ class ConfigError(ValueError):
 
 HASH_VERSION = 1
 """Part of every config hash (see RunConfig.config_hash)."""
-_OPERATIONAL = ("checkpoint.", "torch_threads")
-"""Settings that change how a run is executed, not what it computes: left out of the config hash."""
+_OPERATIONAL = ("checkpoint.", "torch_threads", "grid")
+"""Settings that change how a run is executed or labelled, not what it computes: left out of the config hash."""
 HASH_BASELINE: dict[str, Any] = json.loads(Path(__file__).with_name("hash_baseline.json").read_text())
 """The value each setting is hashed against (RunConfig.config_hash): the dataclass defaults as they were
 when hashing began, plus every setting added since at the value that reproduces the behaviour before it.
@@ -391,6 +391,10 @@ class RunConfig:
     """Env steps between logged learner metrics (loss, epsilon, env steps per second)."""
     budget: str = "quick"
     """Name of the budget the run was resolved with (informational)."""
+    grid: str = ""
+    """The experiments.toml grid a sweep ran this child for (a label: not in the config hash). It names the
+    run when it is not the scheme's own grid, so that the ablation's grids, which all run OP-RL at the
+    same setting, give distinct run names (`oprl train`: none)."""
     fail_at_step: int = 0
     """Testing aid: raise a RuntimeError once this many env steps are done (0 = never)."""
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
@@ -429,8 +433,10 @@ class RunConfig:
 
     @property
     def run_name(self) -> str:
-        """CleanRL-style name: `{env}__{scheme}__{setting}__s{seed}`."""
-        return f"{self.env}__{self.scheme.name}__{self.setting}__s{self.seed}"
+        """CleanRL-style name: `{env}__{scheme}__{setting}__s{seed}`; a child of a grid not named after its
+        scheme (the ablation's) `{env}__{scheme}-{grid}__{setting}__s{seed}`."""
+        label = self.scheme.name if self.grid in ("", self.scheme.name) else f"{self.scheme.name}-{self.grid}"
+        return f"{self.env}__{label}__{self.setting}__s{self.seed}"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

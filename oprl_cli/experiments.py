@@ -281,7 +281,7 @@ def expand(
         mine = []
         for point in grid.points():
             for seed in seed_list:
-                layer = {**grid.set, "scheme.name": grid.scheme, **point, "seed": seed}
+                layer = {**grid.set, "scheme.name": grid.scheme, **point, "seed": seed, "grid": name}
                 try:
                     mine.append((name, _resolve(exp, budget, [(layer, source), (overrides or {}, "")])))
                 except ConfigError as exc:

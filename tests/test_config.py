@@ -1,5 +1,6 @@
 """Config resolution and validation: every bad value gets a ConfigError naming it."""
 
+import dataclasses
 import tomllib
 
 import pytest
@@ -208,3 +209,20 @@ def test_each_dynamic_rule_is_registered_once_and_the_cli_names_the_same_rules()
     assert RULES["eq10"].reads == ("battery",) and RULES["eq12"].reads == ("health", "ammo")
     with pytest.raises(ConfigError, match="eq11 reads the feature.s. health, which env 'delivery' does not have"):
         resolve("delivery", "quick", {"scheme.name": "dynamic", "scheme.rule": "eq11"}, EXPERIMENTS)
+
+
+def test_every_child_of_a_comparison_has_its_own_run_name_and_the_grid_label_is_not_hashed():
+    """The ablation's grids all run OP-RL at M300-K150: its children are named after their grid; the
+    baselines' grids carry their scheme's name, so their run names stay CleanRL's; `grid` is a label."""
+    ablation = expand("delivery", "paper", comparison="ablation", experiments=EXPERIMENTS)
+    names = [cfg.run_name for _, cfg in ablation]
+    assert len(set(names)) == len(names)
+    assert "delivery__oprl-all-fixes__M300-K150__s0" in names
+    baselines = expand("delivery", "paper", only=["main:gamma0.95", "oprl"], experiments=EXPERIMENTS)
+    assert [cfg.run_name for _, cfg in baselines][:2] == [
+        "delivery__main__gamma0.95__s0",
+        "delivery__main__gamma0.95__s1",
+    ]
+    same = {grid: cfg for grid, cfg in [*ablation, *baselines] if cfg.seed == 0 and grid in ("oprl", "all-fixes")}
+    assert same["oprl"].config_hash == same["all-fixes"].config_hash  # one run serves both rows
+    assert dataclasses.replace(same["oprl"], grid="").config_hash == same["oprl"].config_hash
