@@ -136,6 +136,6 @@ def collect(
         cell.runs = runs[runs["config_hash"].isin(hashes)] if len(runs) else runs
     out = Collected(env, budget, cells)
     for cell in cells.values():
-        grid = "" if comparison == "baselines" else f" ({comparison} grid {cell.grid})"  # names repeat across grids
+        grid = "" if comparison == "baselines" else f" ({comparison} grid {cell.grid})"  # which row is missing it
         out.notes.extend(f"missing run: {name}{grid}" for name in cell.missing)
     return out

@@ -392,9 +392,9 @@ class RunConfig:
     budget: str = "quick"
     """Name of the budget the run was resolved with (informational)."""
     grid: str = ""
-    """The experiments.toml grid a sweep ran this child for (a label: not in the config hash). It names the
-    run when it is not the scheme's own grid, so that the ablation's grids, which all run OP-RL at the
-    same setting, give distinct run names (`oprl train`: none)."""
+    """The ablation grid a sweep ran this child for (a label: not in the config hash; experiments.expand
+    sets it for grids outside `baselines`, whose runs differ by scheme and setting already). It names the
+    run, since the ablation's grids all run OP-RL at one setting (`oprl train`, baselines: none)."""
     fail_at_step: int = 0
     """Testing aid: raise a RuntimeError once this many env steps are done (0 = never)."""
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)

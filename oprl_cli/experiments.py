@@ -281,7 +281,9 @@ def expand(
         mine = []
         for point in grid.points():
             for seed in seed_list:
-                layer = {**grid.set, "scheme.name": grid.scheme, **point, "seed": seed, "grid": name}
+                layer = {**grid.set, "scheme.name": grid.scheme, **point, "seed": seed}
+                if comparison != "baselines":  # the ablation's grids share scheme and setting: label the runs
+                    layer["grid"] = name
                 try:
                     mine.append((name, _resolve(exp, budget, [(layer, source), (overrides or {}, "")])))
                 except ConfigError as exc:

@@ -137,7 +137,7 @@ def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure
     assert (
         table.loc["before-fixes", "largest logit gap"] != MISSING and table.loc["policy-waits", "deliveries"] == MISSING
     )
-    assert "missing run: delivery__oprl__M12-K6__s0 (ablation grid tight-bounds)" in ts.notes
+    assert "missing run: delivery__oprl-tight-bounds__M12-K6__s0 (ablation grid tight-bounds)" in ts.notes
     assert (tmp_path / "balancer.png").stat().st_size > 10_000 and "before-fixes" in ts.figures["balancer.png"]
     # both runs logged each clause's contrasts: one row of the clauses figure each, the run that the oprl
     # and all-fixes grids share drawn once

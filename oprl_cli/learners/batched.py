@@ -28,7 +28,9 @@ if TYPE_CHECKING:
 # BatchedQ's layer leaves are strided views (a member's row of `flat`), so their view gradients cannot
 # obey autograd's layout contract; the in-place accumulation into them is what we want (checked
 # bit for bit against slicing `flat` in the graph by tests/test_population.py).
-warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
+warnings.filterwarnings(
+    "ignore", message="grad and param do not obey the gradient layout contract", module="torch.autograd"
+)
 
 
 def stacked_mlp(h: torch.Tensor, layers: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
@@ -52,7 +54,8 @@ class BatchedQ(nn.Module):
     `flat.grad` (one preallocated buffer, zeroed in place by `zero_grad`), so the backward pass writes each
     layer's gradient straight into its block. Slicing `flat` inside the graph instead made autograd
     build a zero [P, n_params] tensor per layer and sum them (SliceBackward: 1.4 of 12 ms an update
-    at P = 21, measured with torch.profiler)."""
+    at P = 21, measured with torch.profiler). So never deepcopy, `.to()` or torch.save the module itself:
+    a copy would not share the storage; checkpoints go through `member_state` / `load_member_state`."""
 
     low: torch.Tensor
     scale: torch.Tensor
@@ -97,10 +100,12 @@ class BatchedQ(nn.Module):
 
     def forward(self, obs: torch.Tensor, members: slice | None = None) -> torch.Tensor:
         """[P', N, obs_dim] -> [P', N, n_actions] for the members in `members` (default all)."""
-        sel = members if members is not None else slice(None)
-        if members is None and self.flat.requires_grad and torch.is_grad_enabled():
-            return stacked_mlp((obs - self.low) * self.scale, self.leaves)
-        return stacked_mlp((obs - self.low[sel]) * self.scale[sel], self.layers(self.flat.detach()[sel]))
+        grad = self.flat.requires_grad and torch.is_grad_enabled()
+        layers = self.leaves if grad else self.layers(self.flat.detach())
+        if members is None:
+            return stacked_mlp((obs - self.low) * self.scale, layers)
+        layers = [(w[members], b[members]) for w, b in layers]
+        return stacked_mlp((obs - self.low[members]) * self.scale[members], layers)
 
     def member_state(self, m: int) -> dict[str, torch.Tensor]:
         """Member m as a `QNetwork.state_dict()` (what a single run saves as policy.pt)."""
