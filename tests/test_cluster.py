@@ -323,13 +323,15 @@ def test_a_server_with_basic_auth_refuses_a_client_without_credentials_in_one_li
     assert run.info.status == "FINISHED" and "eval/deliveries" in run.data.metrics
 
 
-def test_an_unreachable_tracking_server_is_one_line_within_seconds(tmp_path):
+def test_an_unreachable_tracking_server_is_one_line_from_the_health_check(tmp_path):
+    """The line is check_server's (a refused GET /health), not MLflow's client giving up after its
+    retries: that text is the evidence of the fast path. No wall-clock bound: an interpreter start with
+    torch and MLflow took 8 s here and over 20 s on a loaded CI machine; a hang still fails the test at
+    oprl_cli's timeout."""
     dead = f"http://127.0.0.1:{free_port()}"
     for args in (["table"], ["runs"], ["train", "--set", "total_steps=100"], ["eval", "abc"]):
-        start = time.monotonic()
         result = oprl_cli(*args, "--tracking-uri", dead, "--out", str(tmp_path)) if args == ["table"] else None
-        result = result or oprl_cli(*args, "--tracking-uri", dead)
-        assert time.monotonic() - start < 20
+        result = result or oprl_cli(*args, "--tracking-uri", dead, timeout=60)
         assert result.returncode == 2, (args, result.stderr)
         assert result.stderr.strip() == (
             f"error: tracking server {dead} is unreachable ([Errno 111] Connection refused); "

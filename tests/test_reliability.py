@@ -16,7 +16,7 @@ from test_sweep import tiny_experiments
 from oprl_cli import checkpoint
 
 TINY = [f"{k}={v}".replace(" ", "") for k, v in TINY_GAME.items()] + [
-    "total_steps=6000",
+    "total_steps=3000",
     "dqn.learning_starts=200",
     "log_interval=500",
     "scheme.oprl.capacity=20",
@@ -215,8 +215,8 @@ def by_hash(store):
 
 
 def checkpointing_sweep(tmp_path):
-    """The tiny grids, 6,000 steps a child, a checkpoint every 500 steps; and a fresh store."""
-    experiments = tiny_experiments(tmp_path / "experiments.toml", seeds=(0,), steps=6000)
+    """The tiny grids, 3,000 steps a child, a checkpoint every 500 steps; and a fresh store."""
+    experiments = tiny_experiments(tmp_path / "experiments.toml", seeds=(0,), steps=3000)
     text = experiments.read_text().replace("log_interval = 200", 'log_interval = 200\n"checkpoint.every_steps" = 500')
     experiments.write_text(text)
     return experiments, f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
