@@ -330,8 +330,8 @@ def test_an_unreachable_tracking_server_is_one_line_from_the_health_check(tmp_pa
     oprl_cli's timeout."""
     dead = f"http://127.0.0.1:{free_port()}"
     for args in (["table"], ["runs"], ["train", "--set", "total_steps=100"], ["eval", "abc"]):
-        result = oprl_cli(*args, "--tracking-uri", dead, "--out", str(tmp_path)) if args == ["table"] else None
-        result = result or oprl_cli(*args, "--tracking-uri", dead, timeout=60)
+        out = ["--out", str(tmp_path)] if args == ["table"] else []
+        result = oprl_cli(*args, *out, "--tracking-uri", dead, timeout=60)
         assert result.returncode == 2, (args, result.stderr)
         assert result.stderr.strip() == (
             f"error: tracking server {dead} is unreachable ([Errno 111] Connection refused); "
