@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from oprl_cli import paper
 from oprl_cli.collect import MISSING, Cell, Collected
+from oprl_cli.config import DeliveryConfig
 from oprl_cli.stats import fmt_interval
 from oprl_cli.tracking import RunSource
 
@@ -28,15 +30,20 @@ def _history_max(tracker: RunSource, run_id: str, key: str) -> float:
     return max((value for _, value in tracker.metric_history(run_id, key)), default=float("nan"))
 
 
-def _greedy_charge_weights(tracker: RunSource, run_id: str, capacity: int) -> tuple[float, float]:
-    """Mean w_charges over the greedy episodes' charges taken at battery <= LOW_BATTERY, and at full battery
-    (a bump on the station: the battery after the step is the capacity and was at least capacity - 1)."""
+def _greedy_charge_weights(tracker: RunSource, run_id: str, capacity: int) -> tuple[float, float, float]:
+    """Mean w_charges over the greedy episodes' charges: all of them, those taken at battery <= LOW_BATTERY,
+    and those at full battery (a bump on the station: the battery after the step is the capacity and was at
+    least capacity - 1)."""
     trace = pd.read_csv(io.StringIO(tracker.download_text(run_id, "eval_trace.csv")))  # every FINISHED run has it
     charges = trace[trace["r_charges"] > 0]
     # the trace's `battery` is the state before the step (the decision's battery)
     low = charges[charges["battery"] <= LOW_BATTERY]["w_charges"]
     full = charges[charges["battery"] >= capacity - 1]["w_charges"]
-    return (float(low.mean()) if len(low) else math.nan), (float(full.mean()) if len(full) else math.nan)
+    return _mean(charges["w_charges"]), _mean(low), _mean(full)
+
+
+def _mean(values: pd.Series) -> float:
+    return float(values.mean()) if len(values) else math.nan
 
 
 def _fmt(values: list[float]) -> str:
@@ -44,10 +51,33 @@ def _fmt(values: list[float]) -> str:
     return fmt_interval(values) if values else MISSING
 
 
+def paper_row(capacity: int) -> dict[str, object]:
+    """The paper's OP-RL in the ablation's columns, from Table II's greedy trajectory (one episode, so no
+    interval): a charge is an event where the process's j grows, at the battery Table II lists for it
+    (15, 5, 7, 5, 8); the last event's i/j are the deliveries and charges. The paper reports no logit gaps."""
+    done = [tuple(int(x) for x in p.split("/")) for p in paper.TABLE2["process"]]
+    grew = [k for k in range(len(done)) if done[k][1] > (done[k - 1][1] if k else 0)]
+    battery, w_c = paper.TABLE2["battery"], paper.TABLE2["w_c"]
+    every = [w_c[k] for k in grew]
+    low = [w_c[k] for k in grew if battery[k] <= LOW_BATTERY]
+    full = [w_c[k] for k in grew if battery[k] >= capacity - 1]
+    return {
+        "configuration": "the paper (Table II)",
+        "seeds": MISSING,
+        "deliveries": str(done[-1][0]),
+        "charges": str(done[-1][1]),
+        "w_c at charges": f"{np.mean(every):.2f}",
+        f"w_c at charges, battery <= {LOW_BATTERY}": f"{np.mean(low):.2f}" if low else MISSING,
+        "w_c at charges, full battery": f"{np.mean(full):.2f}" if full else MISSING,
+        "largest logit gap": MISSING,
+    }
+
+
 def ablation_table(tracker: RunSource, col: Collected) -> pd.DataFrame:
     """One row per ablation grid: greedy deliveries and charges, the weights at greedy charges, and the
-    largest logit gap over training (mean [95% bootstrap CI] over seeds)."""
-    rows = []
+    largest logit gap over training (mean [95% bootstrap CI] over seeds); last, the paper's OP-RL
+    (`paper_row`) for reference."""
+    rows: list[dict[str, object]] = []
     for cell in col.cells.values():
         ids = list(cell.runs["run_id"]) if len(cell.runs) else []
         capacity = cell.configs[0].delivery.capacity
@@ -58,12 +88,13 @@ def ablation_table(tracker: RunSource, col: Collected) -> pd.DataFrame:
                 "seeds": len(ids),
                 "deliveries": fmt_interval(cell.values("deliveries")),
                 "charges": fmt_interval(cell.values("charges")),
-                f"w_c at charges, battery <= {LOW_BATTERY}": _fmt([w[0] for w in weights]),
-                "w_c at charges, full battery": _fmt([w[1] for w in weights]),
+                "w_c at charges": _fmt([w[0] for w in weights]),
+                f"w_c at charges, battery <= {LOW_BATTERY}": _fmt([w[1] for w in weights]),
+                "w_c at charges, full battery": _fmt([w[2] for w in weights]),
                 "largest logit gap": _fmt([_history_max(tracker, r, "balancer/logit_gap_max") for r in ids]),
             }
         )
-    return pd.DataFrame(rows)
+    return pd.DataFrame([*rows, paper_row(DeliveryConfig().capacity)])
 
 
 def _first_runs(cells: list[Cell]) -> list[tuple[str, str]]:
