@@ -46,6 +46,8 @@ def serve(uri: str, port: int, timeout: float = 180.0) -> subprocess.Popen:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
+        # no GenAI job runners (about ten extra processes of ~240 MB each that the runs view never uses)
+        env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
     )
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
