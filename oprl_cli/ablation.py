@@ -51,16 +51,17 @@ def _fmt(values: list[float]) -> str:
     return fmt_interval(values) if values else MISSING
 
 
-def paper_row(capacity: int) -> dict[str, object]:
+def paper_row() -> dict[str, object]:
     """The paper's OP-RL in the ablation's columns, from Table II's greedy trajectory (one episode, so no
     interval): a charge is an event where the process's j grows, at the battery Table II lists for it
-    (15, 5, 7, 5, 8); the last event's i/j are the deliveries and charges. The paper reports no logit gaps."""
+    (15, 5, 7, 5, 8); the last event's i/j are the deliveries and charges. The paper reports no logit gaps.
+    Full battery: our env's default capacity (DeliveryConfig, 20; the paper gives 20 units per charge)."""
     done = [tuple(int(x) for x in p.split("/")) for p in paper.TABLE2["process"]]
     grew = [k for k in range(len(done)) if done[k][1] > (done[k - 1][1] if k else 0)]
     battery, w_c = paper.TABLE2["battery"], paper.TABLE2["w_c"]
     every = [w_c[k] for k in grew]
     low = [w_c[k] for k in grew if battery[k] <= LOW_BATTERY]
-    full = [w_c[k] for k in grew if battery[k] >= capacity - 1]
+    full = [w_c[k] for k in grew if battery[k] >= DeliveryConfig().capacity - 1]
     return {
         "configuration": "the paper (Table II)",
         "seeds": MISSING,
@@ -94,7 +95,7 @@ def ablation_table(tracker: RunSource, col: Collected) -> pd.DataFrame:
                 "largest logit gap": _fmt([_history_max(tracker, r, "balancer/logit_gap_max") for r in ids]),
             }
         )
-    return pd.DataFrame([*rows, paper_row(DeliveryConfig().capacity)])
+    return pd.DataFrame([*rows, paper_row()])
 
 
 def _first_runs(cells: list[Cell]) -> list[tuple[str, str]]:
