@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Annotated
 
@@ -83,11 +84,18 @@ def table(
         Path | None, typer.Option(help="Read the runs from this `oprl export` file instead of a tracking store.")
     ] = None,
     experiments: Annotated[Path | None, typer.Option(help="Experiments file \\[default: ./experiments.toml].")] = None,
+    seeds: Annotated[
+        int | None,
+        typer.Option(
+            min=1, help="Expect seeds 0..N-1, as `oprl compare --seeds N` ran them \\[default: the env's seeds]."
+        ),
+    ] = None,
 ) -> None:
     """Regenerate the paper's tables and figures from tracked runs or an exported archive (never trains).
 
     Examples: oprl table --env delivery --budget paper ·
-    oprl table --archive results/reference-quick/delivery/runs.json.gz --out results/reference-quick
+    oprl table --archive results/reference-quick/delivery/runs.json.gz --out results/reference-quick ·
+    oprl table --archive results/paper10/delivery/runs-paper.json.gz --seeds 10 --out results/paper10
     """
     from oprl_cli.archive import Archive
     from oprl_cli.tables import BUILDERS, builder, folder, latest_sweep, write
@@ -124,7 +132,9 @@ def table(
             newest = latest_sweep(tracker, name)
             chosen = budget or (newest.data.tags.get("budget", "quick") if newest else "quick")
             target = out / folder(name, overrides)
-            ts = builder(name, overrides)(tracker, chosen, target, experiments)
+            ts = builder(name, overrides)(tracker, chosen, target, experiments, seeds=seeds)
+            if seeds is not None:  # the README's Regenerate line repeats it
+                ts = dataclasses.replace(ts, flags=f"{ts.flags} --seeds {seeds}")
             hidden = 0
             for title, frame in ts.tables.values():
                 shown = without_missing(frame)

@@ -121,13 +121,15 @@ def collect(
     experiments: Path | None = None,
     overrides: dict[str, Any] | None = None,
     comparison: str = "baselines",
+    seeds: int | None = None,
 ) -> Collected:
-    """Match the env's expanded grids (of `comparison`) against the FINISHED runs (the newest per config hash)."""
+    """Match the env's expanded grids (of `comparison`; seeds 0..`seeds`-1 when given, as `oprl compare
+    --seeds`, else the file's) against the FINISHED runs (the newest per config hash)."""
     runs = runs_frame(tracker, env, budget)
     if len(runs):
         runs = runs.sort_values("start_time").drop_duplicates("config_hash", keep="last")
     cells: dict[tuple[str, str], Cell] = {}
-    for grid, cfg in expand(env, budget, experiments=experiments, overrides=overrides, comparison=comparison):
+    for grid, cfg in expand(env, budget, seeds, None, experiments, overrides, comparison):
         key = (grid, cfg.setting)
         cell = cells.setdefault(key, Cell(grid, cfg.setting, [], runs.iloc[0:0]))
         cell.configs.append(cfg)

@@ -84,6 +84,21 @@ def test_a_missing_run_is_a_dash_with_a_note(swept, tmp_path):
     assert empty.tables["table1"][1]["deliveries"].iloc[0] == MISSING
 
 
+def test_table_seeds_expects_the_seeds_a_compare_seeds_sweep_ran(swept, tmp_path):
+    """`oprl table --seeds N` expects seeds 0..N-1 (as `oprl compare --seeds N`), not the file's list, and
+    its README's Regenerate line repeats the flag; N < 1 is refused by Typer."""
+    _, path, store = swept
+    argv = ["table", "--budget", "tiny", "--seeds", "3", "--out", str(tmp_path), "--tracking-uri", store]
+    result = CliRunner().invoke(app, [*argv, "--experiments", str(path)])
+    assert result.exit_code == 0, result.output
+    table1 = (tmp_path / "delivery" / "table1.md").read_text()
+    assert "| 1/3 " in table1 and "| 1/1 " not in table1
+    readme = (tmp_path / "delivery" / "README.md").read_text()
+    assert "--seeds 3 --budget tiny" in readme and "missing run: delivery__dynamic__eq10-delta5__s2" in readme
+    bad = CliRunner().invoke(app, ["table", "--seeds", "0", "--tracking-uri", store])
+    assert bad.exit_code == 2 and "--seeds" in bad.output
+
+
 def test_the_screen_leaves_out_the_rows_without_runs_the_files_keep_them(swept, tmp_path):
     _, path, store = swept
     argv = ["table", "--budget", "paper", "--out", str(tmp_path), "--tracking-uri", store, "--experiments", str(path)]

@@ -213,8 +213,10 @@ def plot_policy_maps(
 # --- writing ---------------------------------------------------------------------------------------
 
 
-def delivery_tables(tracker: RunSource, budget: str, out: Path, experiments: Path | None = None) -> TableSet:
-    col = collect(tracker, "delivery", budget, experiments)
+def delivery_tables(
+    tracker: RunSource, budget: str, out: Path, experiments: Path | None = None, seeds: int | None = None
+) -> TableSet:
+    col = collect(tracker, "delivery", budget, experiments, seeds=seeds)
     t2, t2_run = delivery_table2(tracker, col)
     tables = {
         "table1": (
@@ -248,7 +250,7 @@ def delivery_tables(tracker: RunSource, budget: str, out: Path, experiments: Pat
     )
     maps = plot_policy_maps(tracker, col, out / "fig7.png")
     notes = list(col.notes)
-    ablation = _ablation(tracker, col, experiments)
+    ablation = _ablation(tracker, col, experiments, seeds)
     if ablation is not None:
         tables["ablation"] = (
             "Ablation of OP-RL's fixes (issue 16): greedy evaluation and the learned weights, mean [95% bootstrap CI] over seeds",
@@ -290,11 +292,13 @@ def delivery_tables(tracker: RunSource, budget: str, out: Path, experiments: Pat
     return TableSet("delivery", budget, tables, figures, notes, provenance(tracker, col), links=run_links(tracker, col))
 
 
-def _ablation(tracker: RunSource, baselines: Collected, experiments: Path | None) -> Collected | None:
+def _ablation(
+    tracker: RunSource, baselines: Collected, experiments: Path | None, seeds: int | None = None
+) -> Collected | None:
     """The ablation grids' runs, when the experiments file has such grids and one that is not also a
     baseline (the ablation's all-fixes grid is the `oprl` grid) has runs."""
     try:
-        found = collect(tracker, baselines.env, baselines.budget, experiments, comparison="ablation")
+        found = collect(tracker, baselines.env, baselines.budget, experiments, comparison="ablation", seeds=seeds)
     except ConfigError:  # no ablation grids in this experiments file
         return None
     shared = {c.config_hash for cell in baselines.cells.values() for c in cell.configs}

@@ -112,8 +112,10 @@ def plot_weights_vs_state(tracker: RunSource, col: Collected, path: Path) -> str
     return caption
 
 
-def doom_tables(tracker: RunSource, budget: str, out: Path, experiments: Path | None = None) -> TableSet:
-    col = collect(tracker, "doom", budget, experiments)
+def doom_tables(
+    tracker: RunSource, budget: str, out: Path, experiments: Path | None = None, seeds: int | None = None
+) -> TableSet:
+    col = collect(tracker, "doom", budget, experiments, seeds=seeds)
     episodes = 20
     scripted = scripted_reference(next(iter(col.cells.values())).configs[0], episodes)
     tables = {

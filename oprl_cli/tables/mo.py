@@ -71,8 +71,9 @@ def mo_tables(
     experiments: Path | None = None,
     env: str = "",
     overrides: dict[str, Any] | None = None,
+    seeds: int | None = None,
 ) -> TableSet:
-    col = collect(tracker, env, budget, experiments, overrides)
+    col = collect(tracker, env, budget, experiments, overrides, seeds=seeds)
     cfg = next(iter(col.cells.values())).configs[0]
     objectives = env_info(make_env(cfg)).objective_names
     tables = {
