@@ -4,6 +4,7 @@ The round trip from a live store (export, then the same tables from the archive)
 on the store its tiny sweep made."""
 
 import gzip
+import re
 
 import pytest
 from conftest import ROOT, flat, oprl_cli
@@ -21,7 +22,12 @@ def test_a_committed_archive_exists():
 def test_every_committed_archive_rebuilds_its_committed_tables_byte_for_byte(archive, tmp_path):
     rel = archive.relative_to(ROOT)
     committed_out = rel.parent.parent  # tables sit beside their archive: <out>/<env folder>/
-    result = oprl_cli("table", "--archive", str(rel), "--out", str(tmp_path), timeout=600)
+    # the seeds a `--seeds N` sweep ran, as the committed README's Regenerate line names them
+    seeds = re.search(
+        r"^Regenerate: `oprl table [^`]*?--seeds (\d+)", (ROOT / rel.parent / "README.md").read_text(), re.M
+    )
+    flags = ["--seeds", seeds.group(1)] if seeds else []
+    result = oprl_cli("table", "--archive", str(rel), *flags, "--out", str(tmp_path), timeout=600)
     assert result.returncode == 0, result.stderr
     written = sorted((tmp_path / rel.parent.name).glob("*.md"))
     assert {p.name for p in written} >= {"README.md"} and len(written) >= 2
@@ -31,7 +37,7 @@ def test_every_committed_archive_rebuilds_its_committed_tables_byte_for_byte(arc
         text = path.read_text().replace(f"--out {tmp_path} ", f"--out {committed_out} ")
         assert text == committed.read_text(), (
             f"{committed} differs from what its archive rebuilds; regenerate it: "
-            f"oprl table --archive {rel} --out {committed_out}"
+            f"oprl table --archive {rel} {' '.join(flags)} --out {committed_out}"
         )
 
 
