@@ -129,7 +129,7 @@ def collect(
     if len(runs):
         runs = runs.sort_values("start_time").drop_duplicates("config_hash", keep="last")
     cells: dict[tuple[str, str], Cell] = {}
-    for grid, cfg in expand(env, budget, seeds, None, experiments, overrides, comparison):
+    for grid, cfg in expand(env, budget, seeds, experiments=experiments, overrides=overrides, comparison=comparison):
         key = (grid, cfg.setting)
         cell = cells.setdefault(key, Cell(grid, cfg.setting, [], runs.iloc[0:0]))
         cell.configs.append(cfg)
