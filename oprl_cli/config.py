@@ -1,18 +1,16 @@
 """Run configuration: frozen dataclasses, their validation with one-line messages, config hashes, and
-building a config from nested TOML tables. Every setting's path is the dotted field path of `RunConfig`
+a run's config from `--set` items and its `config.toml` (the generic TOML <-> dataclass machinery is
+`oprl_cli.settings_io`'s). Every setting's path is the dotted field path of `RunConfig`
 (e.g. `dqn.batch_size`, `scheme.oprl.capacity`). Resolving a run's settings from experiments.toml,
 budgets and overrides is experiments.py's; this module imports no env construction (registry.py)."""
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import hashlib
 import inspect
 import json
-import math
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,16 +22,8 @@ from envs.delivery import check_settings as delivery_check
 from envs.doom.scenario import Scenario
 from envs.mo import is_mo
 from oprl_cli.names import DYNAMIC_RULES, SCHEME_NAMES
-
-
-class ConfigError(ValueError):
-    """Bad user input; the CLI prints the message on one line and exits with code 2."""
-
-    def __init__(self, message: str, path: str | None = None):
-        super().__init__(message)
-        self.path = path
-        """The dotted setting the message is about, when it is about one."""
-
+from oprl_cli.settings_io import ConfigError as ConfigError  # the package's config error, re-exported
+from oprl_cli.settings_io import build, field_paths, flatten, merge, nest, plain, require, unknown_key
 
 HASH_VERSION = 1
 """Part of every config hash (see RunConfig.config_hash)."""
@@ -64,11 +54,6 @@ _DELIVERY = inspect.signature(ChargingDeliveryEnv.__init__).parameters
 CNNS = ("small", "nature")
 CLAUSES = ("op-pareto", "absolute", "pareto-only")
 """`scheme.oprl.clauses`: which clauses of OP-Pareto (Definition 2) order the pairs WeightUpdate fits."""
-
-
-def _require(ok: bool, path: str, message: str) -> None:
-    if not ok:
-        raise ConfigError(f"{path}: {message}", path)
 
 
 @dataclass(frozen=True)
@@ -117,7 +102,7 @@ class DoomConfig:
     """Side of the square grayscale observation."""
 
     def validate(self, path: str) -> None:
-        _require(8 <= self.screen_size <= 480, f"{path}.screen_size", f"must be in 8..480, got {self.screen_size}")
+        require(8 <= self.screen_size <= 480, f"{path}.screen_size", f"must be in 8..480, got {self.screen_size}")
 
 
 @dataclass(frozen=True)
@@ -130,7 +115,7 @@ class MOConfig:
     """Time limit (0 = the env's registered one, or 1,000 when it has none)."""
 
     def validate(self, path: str) -> None:
-        _require(self.max_episode_steps >= 0, f"{path}.max_episode_steps", "must be >= 0")
+        require(self.max_episode_steps >= 0, f"{path}.max_episode_steps", "must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -156,13 +141,13 @@ class A2CConfig:
     """LSTM units (Appendix C-B: the CNN's output feeds an LSTM)."""
 
     def validate(self, path: str) -> None:
-        _require(self.learning_rate > 0, f"{path}.learning_rate", f"must be > 0, got {self.learning_rate}")
-        _require(self.n_steps >= 1, f"{path}.n_steps", f"must be >= 1, got {self.n_steps}")
+        require(self.learning_rate > 0, f"{path}.learning_rate", f"must be > 0, got {self.learning_rate}")
+        require(self.n_steps >= 1, f"{path}.n_steps", f"must be >= 1, got {self.n_steps}")
         for name in ("ent_coef", "vf_coef"):
-            _require(getattr(self, name) >= 0, f"{path}.{name}", f"must be >= 0, got {getattr(self, name)}")
-        _require(self.max_grad_norm > 0, f"{path}.max_grad_norm", "must be > 0")
-        _require(self.cnn in CNNS, f"{path}.cnn", f"unknown cnn {self.cnn!r}; allowed: {', '.join(CNNS)}")
-        _require(self.lstm_hidden >= 1, f"{path}.lstm_hidden", f"must be >= 1, got {self.lstm_hidden}")
+            require(getattr(self, name) >= 0, f"{path}.{name}", f"must be >= 0, got {getattr(self, name)}")
+        require(self.max_grad_norm > 0, f"{path}.max_grad_norm", "must be > 0")
+        require(self.cnn in CNNS, f"{path}.cnn", f"unknown cnn {self.cnn!r}; allowed: {', '.join(CNNS)}")
+        require(self.lstm_hidden >= 1, f"{path}.lstm_hidden", f"must be >= 1, got {self.lstm_hidden}")
 
 
 @dataclass(frozen=True)
@@ -179,9 +164,9 @@ class CheckpointConfig:
     """Newest checkpoints kept (>= 2, so a corrupt newest one has a fallback)."""
 
     def validate(self, path: str) -> None:
-        _require(self.every_seconds >= 0, f"{path}.every_seconds", f"must be >= 0, got {self.every_seconds}")
-        _require(self.every_steps >= 0, f"{path}.every_steps", f"must be >= 0, got {self.every_steps}")
-        _require(self.keep >= 2, f"{path}.keep", f"must be >= 2, got {self.keep}")
+        require(self.every_seconds >= 0, f"{path}.every_seconds", f"must be >= 0, got {self.every_seconds}")
+        require(self.every_steps >= 0, f"{path}.every_steps", f"must be >= 0, got {self.every_steps}")
+        require(self.keep >= 2, f"{path}.keep", f"must be >= 2, got {self.keep}")
 
 
 @dataclass(frozen=True)
@@ -214,18 +199,18 @@ class DQNConfig:
     """Gradient-norm clip."""
 
     def validate(self, path: str) -> None:
-        _require(self.learning_rate > 0, f"{path}.learning_rate", f"must be > 0, got {self.learning_rate}")
+        require(self.learning_rate > 0, f"{path}.learning_rate", f"must be > 0, got {self.learning_rate}")
         for name in ("buffer_size", "batch_size", "train_freq", "gradient_steps", "target_update_interval"):
             value = getattr(self, name)
-            _require(value >= 1, f"{path}.{name}", f"must be >= 1, got {value}")
-        _require(self.learning_starts >= 0, f"{path}.learning_starts", "must be >= 0")
-        _require(self.batch_size <= self.buffer_size, f"{path}.batch_size", "must be <= buffer_size")
+            require(value >= 1, f"{path}.{name}", f"must be >= 1, got {value}")
+        require(self.learning_starts >= 0, f"{path}.learning_starts", "must be >= 0")
+        require(self.batch_size <= self.buffer_size, f"{path}.batch_size", "must be <= buffer_size")
         for name in ("exploration_initial_eps", "exploration_final_eps"):
             value = getattr(self, name)
-            _require(0 < value <= 1, f"{path}.{name}", f"must be in (0, 1], got {value}")
-        _require(0 < self.exploration_fraction <= 1, f"{path}.exploration_fraction", "must be in (0, 1]")
-        _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{path}.hidden", "needs sizes >= 1")
-        _require(self.max_grad_norm > 0, f"{path}.max_grad_norm", "must be > 0")
+            require(0 < value <= 1, f"{path}.{name}", f"must be in (0, 1], got {value}")
+        require(0 < self.exploration_fraction <= 1, f"{path}.exploration_fraction", "must be in (0, 1]")
+        require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{path}.hidden", "needs sizes >= 1")
+        require(self.max_grad_norm > 0, f"{path}.max_grad_norm", "must be > 0")
 
 
 @dataclass(frozen=True)
@@ -273,30 +258,30 @@ class OPRLConfig:
     controlled test of which clause moves which weight (`balancer/contrast_*` metrics)."""
 
     def validate(self, path: str) -> None:
-        _require(0 <= self.label_noise < 1, f"{path}.label_noise", f"must be in [0, 1), got {self.label_noise}")
-        _require(self.weight_decay >= 0, f"{path}.weight_decay", f"must be >= 0, got {self.weight_decay}")
-        _require(0 <= self.holdout < 1, f"{path}.holdout", f"must be in [0, 1), got {self.holdout}")
-        _require(
+        require(0 <= self.label_noise < 1, f"{path}.label_noise", f"must be in [0, 1), got {self.label_noise}")
+        require(self.weight_decay >= 0, f"{path}.weight_decay", f"must be >= 0, got {self.weight_decay}")
+        require(0 <= self.holdout < 1, f"{path}.holdout", f"must be in [0, 1), got {self.holdout}")
+        require(
             self.clauses in CLAUSES,
             f"{path}.clauses",
             f"unknown clauses {self.clauses!r}; allowed: {', '.join(CLAUSES)}",
         )
-        _require(
+        require(
             self.initial_main_weight == 0 or 0 < self.initial_main_weight < 1,
             f"{path}.initial_main_weight",
             f"must be 0 (random init) or in (0, 1), got {self.initial_main_weight}",
         )
         for name in ("capacity", "retain", "weight_updates", "pair_batch"):
             value = getattr(self, name)
-            _require(value >= 1, f"{path}.{name}", f"must be >= 1, got {value}")
-        _require(
+            require(value >= 1, f"{path}.{name}", f"must be >= 1, got {value}")
+        require(
             self.retain < self.capacity,
             f"{path}.retain",
             f"K must be < M (capacity), got K={self.retain} M={self.capacity}",
         )
-        _require(self.learning_rate > 0, f"{path}.learning_rate", "must be > 0")
-        _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{path}.hidden", "needs sizes >= 1")
-        _require(self.cnn in CNNS, f"{path}.cnn", f"unknown cnn {self.cnn!r}; allowed: {', '.join(CNNS)}")
+        require(self.learning_rate > 0, f"{path}.learning_rate", "must be > 0")
+        require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{path}.hidden", "needs sizes >= 1")
+        require(self.cnn in CNNS, f"{path}.cnn", f"unknown cnn {self.cnn!r}; allowed: {', '.join(CNNS)}")
 
 
 @dataclass(frozen=True)
@@ -317,19 +302,19 @@ class SchemeConfig:
     """`oprl` only: the balancer's settings."""
 
     def validate(self, path: str) -> None:
-        _require(
+        require(
             self.name in SCHEME_NAMES,
             f"{path}.name",
             f"unknown scheme {self.name!r}; allowed: {', '.join(SCHEME_NAMES)}",
         )
-        _require(
+        require(
             self.rule in DYNAMIC_RULES,
             f"{path}.rule",
             f"unknown rule {self.rule!r}; allowed: {', '.join(DYNAMIC_RULES)}",
         )
-        _require(self.delta >= 0, f"{path}.delta", f"must be >= 0, got {self.delta}")
+        require(self.delta >= 0, f"{path}.delta", f"must be >= 0, got {self.delta}")
         if self.name == "fixed":
-            _require(len(self.weights) > 0, f"{path}.weights", "the fixed scheme needs weights, e.g. --weights 0.7,0.3")
+            require(len(self.weights) > 0, f"{path}.weights", "the fixed scheme needs weights, e.g. --weights 0.7,0.3")
         self.oprl.validate(f"{path}.oprl")
 
     @property
@@ -401,19 +386,19 @@ class RunConfig:
     """Checkpoint schedule (operational: excluded from the config hash)."""
 
     def validate(self) -> None:
-        _require(known_env(self.env), "env", f"unknown env {self.env!r}; allowed: {ENV_CHOICES}")
-        _require(
+        require(known_env(self.env), "env", f"unknown env {self.env!r}; allowed: {ENV_CHOICES}")
+        require(
             self.learner in LEARNER_NAMES,
             "learner",
             f"unknown learner {self.learner!r}; allowed: {', '.join(LEARNER_NAMES)}",
         )
-        _require(0 < self.gamma <= 1, "gamma", f"must be in (0, 1], got {self.gamma}")
+        require(0 < self.gamma <= 1, "gamma", f"must be in (0, 1], got {self.gamma}")
         for name in ("total_steps", "n_envs", "eval_episodes", "torch_threads", "log_interval"):
             value = getattr(self, name)
-            _require(value >= 1, name, f"must be >= 1, got {value}")
-        _require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
-        _require(self.fail_at_step >= 0, "fail_at_step", f"must be >= 0, got {self.fail_at_step}")
-        _require(
+            require(value >= 1, name, f"must be >= 1, got {value}")
+        require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+        require(self.fail_at_step >= 0, "fail_at_step", f"must be >= 0, got {self.fail_at_step}")
+        require(
             0 <= self.env_workers <= self.n_envs,
             "env_workers",
             f"must be in 0..n_envs ({self.n_envs}), got {self.env_workers}",
@@ -471,13 +456,8 @@ class RunConfig:
         set scheme.oprl.capacity = 500 for every Doom run)."""
         live = RunConfig().flat()
         unused = self.unused
-        kept = {k: v for k, v in self.flat().items() if not (k.startswith(unused) and _plain(v) == _plain(live[k]))}
+        kept = {k: v for k, v in self.flat().items() if not (k.startswith(unused) and plain(v) == plain(live[k]))}
         return settings_hash(kept, HASH_BASELINE)
-
-
-def _plain(value: Any) -> Any:
-    """The value as JSON gives it back (tuples become lists), to compare with the baseline file."""
-    return json.loads(json.dumps(value))
 
 
 def settings_hash(flat: dict[str, Any], baseline: dict[str, Any]) -> str:
@@ -488,103 +468,10 @@ def settings_hash(flat: dict[str, Any], baseline: dict[str, Any]) -> str:
     diff = {
         k: v
         for k, v in flat.items()
-        if k != "budget" and not k.startswith(_OPERATIONAL) and (k not in baseline or _plain(v) != baseline[k])
+        if k != "budget" and not k.startswith(_OPERATIONAL) and (k not in baseline or plain(v) != baseline[k])
     }
     diff["__version__"] = HASH_VERSION
     return hashlib.sha256(json.dumps(diff, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in data.items():
-        path = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(flatten(value, f"{path}."))
-        else:
-            out[path] = value
-    return out
-
-
-def _field_paths(cls: type, prefix: str = "") -> list[str]:
-    paths = []
-    for f in dataclasses.fields(cls):
-        hint = typing.get_type_hints(cls)[f.name]
-        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-            paths.extend(_field_paths(hint, f"{prefix}{f.name}."))
-        else:
-            paths.append(f"{prefix}{f.name}")
-    return paths
-
-
-def _unknown_key(path: str, allowed: list[str], source: str) -> ConfigError:
-    close = difflib.get_close_matches(path, allowed, n=1)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
-    return ConfigError(f"{source}unknown key {path!r}{hint}")
-
-
-def _coerce(value: Any, hint: Any, path: str, source: str) -> Any:
-    """Check one value against a field's type; ints are accepted for floats, nothing else is cast."""
-    origin = typing.get_origin(hint)
-    if origin is tuple:
-        item = typing.get_args(hint)[0]
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{source}{path}: expected a list, got {value!r}")
-        return tuple(_coerce(v, item, f"{path}[{i}]", source) for i, v in enumerate(value))
-    if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
-        if not math.isfinite(value):  # TOML's inf/nan, or `--delta 1e400` (a float overflowing to inf)
-            raise ConfigError(f"{source}{path}: must be a finite number, got {value!r}")
-        return float(value)
-    if hint is int and isinstance(value, int) and not isinstance(value, bool):
-        return value
-    if hint in (str, bool) and type(value) is hint:
-        return value
-    raise ConfigError(f"{source}{path}: expected {getattr(hint, '__name__', hint)}, got {value!r}")
-
-
-def build(cls: type, data: dict[str, Any], prefix: str = "", source: str = "") -> Any:
-    """Build a (nested) frozen dataclass from plain data, rejecting unknown keys and wrong types."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        path = f"{prefix}{key}"
-        if key not in names:
-            raise _unknown_key(path, _field_paths(RunConfig), source)
-        hint = hints[key]
-        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-            if not isinstance(value, dict):
-                raise ConfigError(f"{source}{path}: expected a table, got {value!r}")
-            kwargs[key] = build(hint, value, f"{path}.", source)
-        else:
-            kwargs[key] = _coerce(value, hint, path, source)
-    try:
-        return cls(**kwargs)
-    except ValueError as exc:  # a dataclass that checks itself (envs.doom.scenario.Scenario)
-        raise ConfigError(f"{source}{prefix.rstrip('.') or cls.__name__}: {exc}") from None
-
-
-def nest(overrides: dict[str, Any]) -> dict[str, Any]:
-    """`{"a.b": 1}` -> `{"a": {"b": 1}}`, merging paths that share a prefix."""
-    out: dict[str, Any] = {}
-    for path, value in overrides.items():
-        node = out
-        *parents, leaf = path.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"{path}: {p!r} is a value, not a table")
-        node[leaf] = value
-    return out
-
-
-def merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in top.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = merge(out[key], value)
-        else:
-            out[key] = value
-    return out
 
 
 def parse_set(item: str) -> tuple[str, Any]:
@@ -594,8 +481,8 @@ def parse_set(item: str) -> tuple[str, Any]:
     path, raw = (part.strip() for part in item.split("=", 1))
     if not path or not raw:
         raise ConfigError(f"--set {item!r}: expected path=value, e.g. --set dqn.batch_size=128")
-    if path not in _field_paths(RunConfig):
-        raise _unknown_key(path, _field_paths(RunConfig), "--set: ")
+    if path not in field_paths(RunConfig):
+        raise unknown_key(path, field_paths(RunConfig), "--set: ")
     try:
         return path, tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:

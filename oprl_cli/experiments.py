@@ -22,13 +22,13 @@ from oprl_cli.config import (
     ENV_CHOICES,
     ConfigError,
     RunConfig,
-    _field_paths,
-    _unknown_key,
     build,
+    field_paths,
     flatten,
     known_env,
     merge,
     nest,
+    unknown_key,
 )
 from oprl_cli.names import COMPARISONS, SCHEME_NAMES
 
@@ -79,10 +79,10 @@ def _flat_layer(table: Any, where: str) -> dict[str, Any]:
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: expected a table, got {table!r}")
     flat = flatten(table)
-    allowed = _field_paths(RunConfig)
+    allowed = field_paths(RunConfig)
     for path in flat:
         if path not in allowed:
-            raise _unknown_key(path, allowed, f"{where} ")
+            raise unknown_key(path, allowed, f"{where} ")
     return flat
 
 
@@ -102,7 +102,7 @@ def load_experiments(path: Path) -> dict[str, EnvExperiments]:
             raise ConfigError(f"{path}: unknown environment table {env!r}; allowed: {ENV_CHOICES}")
         for key in table:
             if key not in _ENV_KEYS:
-                raise _unknown_key(f"{env}.{key}", [f"{env}.{k}" for k in _ENV_KEYS], f"{path}: ")
+                raise unknown_key(f"{env}.{key}", [f"{env}.{k}" for k in _ENV_KEYS], f"{path}: ")
         seeds = table.get("seeds", [0])
         if not isinstance(seeds, list) or not seeds or not all(type(x) is int and x >= 0 for x in seeds):
             raise ConfigError(f"{path}: {env}.seeds: expected a non-empty list of integers >= 0, got {seeds!r}")
@@ -118,7 +118,7 @@ def load_experiments(path: Path) -> dict[str, EnvExperiments]:
                 raise ConfigError(f"{where}: expected a table")
             for key in g:
                 if key not in _GRID_KEYS:
-                    raise _unknown_key(key, list(_GRID_KEYS), f"{where} ")
+                    raise unknown_key(key, list(_GRID_KEYS), f"{where} ")
             scheme = g.get("scheme")
             if scheme not in SCHEME_NAMES:
                 raise ConfigError(f"{where} scheme: unknown scheme {scheme!r}; allowed: {', '.join(SCHEME_NAMES)}")
