@@ -248,6 +248,10 @@ class OPRLConfig:
     chosen by measurement (README, "OP-RL's balancing"): warm-started, the logit gaps grew to 27 and the
     weights collapsed to main-only; refitted they stayed at 5-8 (label noise 0.1 and held-out early
     stopping did not bound them; weight decay 0.01 did, with slower learning). False: warm start."""
+    logit_bound: float = 0.0
+    """If > 0: each pre-softmax output of the weight net is squashed to (-b, b) by b * tanh(z / b), so the
+    logit gap between objectives stays below 2b in every iteration by construction (issue 16 asks for < 8:
+    b = 4); 0: unbounded, the paper's softmax. Not in the paper."""
     holdout: float = 0.0
     """Share of the ordered pairs held out to stop each WeightUpdate early once their loss stops
     improving (0: always `weight_updates` steps)."""
@@ -260,6 +264,7 @@ class OPRLConfig:
     def validate(self, path: str) -> None:
         require(0 <= self.label_noise < 1, f"{path}.label_noise", f"must be in [0, 1), got {self.label_noise}")
         require(self.weight_decay >= 0, f"{path}.weight_decay", f"must be >= 0, got {self.weight_decay}")
+        require(self.logit_bound >= 0, f"{path}.logit_bound", f"must be >= 0 (0: unbounded), got {self.logit_bound}")
         require(0 <= self.holdout < 1, f"{path}.holdout", f"must be in [0, 1), got {self.holdout}")
         require(
             self.clauses in CLAUSES,

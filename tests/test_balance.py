@@ -7,7 +7,7 @@ from gymnasium import spaces
 
 from oprl_cli.balance import Trajectory, make_scheme
 from oprl_cli.balance.buffer import TrajectoryBuffer
-from oprl_cli.config import OPRLConfig, SchemeConfig
+from oprl_cli.config import ConfigError, OPRLConfig, SchemeConfig
 from oprl_cli.env_info import EnvInfo
 
 DELIVERY = EnvInfo(
@@ -76,6 +76,34 @@ def test_weight_net_outputs_a_simplex_and_learns_a_planted_ordering():
     metrics = scheme.update()
     assert metrics["balancer/pair_accuracy"] >= 0.95
     assert len(scheme.buffer) == cfg.retain and not scheme.ready()
+
+
+def test_a_logit_bound_keeps_every_gap_below_twice_the_bound():
+    """`scheme.oprl.logit_bound` b: the same planted fit whose unbounded gaps exceed 2b stays below 2b,
+    with the ordering still learned; an initial main weight is taken through the bound exactly."""
+
+    def fitted(bound: float) -> dict[str, float]:
+        torch.manual_seed(0)
+        rng = np.random.default_rng(0)
+        cfg = OPRLConfig(capacity=120, retain=60, weight_updates=400, learning_rate=3e-3, logit_bound=bound)
+        scheme = make_scheme(SchemeConfig(name="oprl", oprl=cfg), DELIVERY, rng)
+        for i in range(cfg.capacity):
+            scheme.observe_episode(traj(rng.integers(0, 6), rng.integers(0, 6), length=12, seed=i))
+        return scheme.update()
+
+    free, bounded = fitted(0.0), fitted(2.0)
+    assert free["balancer/logit_gap_max"] > 4.0 > bounded["balancer/logit_gap_max"], (free, bounded)
+    assert bounded["balancer/pair_accuracy"] >= 0.95
+    cfg = OPRLConfig(initial_main_weight=0.9, logit_bound=4.0)
+    scheme = make_scheme(SchemeConfig(name="oprl", oprl=cfg), DELIVERY, np.random.default_rng(0))
+    w = scheme.weights(obs_with_battery(1, 19), torch.tensor([0, 3]))
+    assert torch.allclose(w[:, 0], torch.tensor([0.9, 0.9]))
+    with pytest.raises(ConfigError, match="initial_main_weight: 0.999 needs a logit of 6.91, beyond"):
+        make_scheme(
+            SchemeConfig(name="oprl", oprl=OPRLConfig(initial_main_weight=0.999, logit_bound=3.0)),
+            DELIVERY,
+            np.random.default_rng(0),
+        )
 
 
 DOOM = EnvInfo(
@@ -249,7 +277,6 @@ def test_probe_refits_a_saved_buffer_under_each_clause(tmp_path):
     """`balance.probe`: a buffer saved from a checkpoint comes back whole, and refitting it under each
     clause fits that clause's pairs only; a file that is not a checkpoint is one ConfigError."""
     from oprl_cli.balance import probe
-    from oprl_cli.config import ConfigError
 
     buf = TrajectoryBuffer(8)
     for cells in (NEEDED, NEEDED, TIED, TIED, DIED, DIED):

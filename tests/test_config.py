@@ -64,6 +64,7 @@ def test_parse_set(item, expected):
         ({"delivery.packages": [[1, 1], [1, 1]]}, "delivery: packages must be non-empty and consecutive packages"),
         ({"dqn.learning_rate": float("inf")}, "dqn.learning_rate: must be a finite number, got inf"),
         ({"scheme.oprl.label_noise": float("nan")}, "scheme.oprl.label_noise: must be a finite number, got nan"),
+        ({"scheme.oprl.logit_bound": -1.0}, "scheme.oprl.logit_bound: must be >= 0 (0: unbounded), got -1.0"),
         (
             {"scheme.oprl.clauses": "both"},
             "scheme.oprl.clauses: unknown clauses 'both'; allowed: op-pareto, absolute, pareto-only",

@@ -55,6 +55,7 @@ class OPRL(RewardScheme):
             cfg.hidden,
             initial_main_weight=cfg.initial_main_weight or None,
             cnn=cfg.cnn,
+            logit_bound=cfg.logit_bound,
         )
 
     def _new_optimizer(self) -> torch.optim.Optimizer:

@@ -11,6 +11,7 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
+from oprl_cli.config import ConfigError
 from oprl_cli.learners.networks import mlp, obs_encoder
 
 
@@ -26,9 +27,11 @@ class WeightNet(nn.Module):
         hidden: Sequence[int],
         initial_main_weight: float | None = None,
         cnn: str = "small",
+        logit_bound: float = 0.0,
     ):
         super().__init__()
         self.n_actions = n_actions
+        self.logit_bound = logit_bound
         # on Doom: the policy's CNN + features encoder (without its LSTM: the buffer keeps single rewarding
         # steps, not sequences; Sec. V-A)
         self.encoder, dim = obs_encoder(obs_space, cnn)
@@ -41,12 +44,23 @@ class WeightNet(nn.Module):
             nn.init.zeros_(last.weight)
             bias = torch.zeros(reward_dim)
             bias[0] = math.log(initial_main_weight * (reward_dim - 1) / (1 - initial_main_weight))
+            if logit_bound > 0:  # the bias is taken through the bound (see `logits`): invert it
+                if abs(bias[0]) >= logit_bound:
+                    raise ConfigError(
+                        f"scheme.oprl.initial_main_weight: {initial_main_weight} needs a logit of {bias[0]:.2f}, "
+                        f"beyond scheme.oprl.logit_bound = {logit_bound:g}; lower one or raise the other"
+                    )
+                bias[0] = logit_bound * math.atanh(bias[0] / logit_bound)
             last.bias.data.copy_(bias)
 
     def logits(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The pre-softmax outputs (their spread is the margin `diagnostics.logit_gaps` watches)."""
+        """The pre-softmax outputs (their spread is the margin `diagnostics.logit_gaps` watches). With a
+        `logit_bound` b > 0 each is b * tanh(z / b), in (-b, b): the gap between two objectives stays
+        below 2b whatever the fit does, so no w_i goes below 1 / (1 + (d - 1) e^(2b)) (b = 4: 0.03%)."""
         x = torch.cat([self.encoder(obs), F.one_hot(actions.long(), self.n_actions).float()], dim=-1)
         logits: torch.Tensor = self.head(x)
+        if self.logit_bound > 0:
+            logits = self.logit_bound * torch.tanh(logits / self.logit_bound)
         return logits
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
