@@ -1,15 +1,18 @@
 """The CLI end to end on tiny budgets, asserting what the MLflow store holds afterwards."""
 
 import re
+import tomllib
 from pathlib import Path
 
 import pandas as pd
 import pytest
+import tomli_w
 from conftest import EXPERIMENTS, TINY_GAME, oprl_cli
 from mlflow.tracking import MlflowClient
 from typer.testing import CliRunner
 
 from oprl_cli.cli import app
+from oprl_cli.config import parse_set
 
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 TINY_SETS = [f"{k}={v}".replace(" ", "") for k, v in TINY_GAME.items()] + [
@@ -233,10 +236,13 @@ DOOM_SETS = [
 
 
 def test_doom_train_eval_record_and_table(store, tmp_path):
-    args = ["train", "--env", "doom", "--scheme", "oprl", "--tracking-uri", store, "--experiments", str(EXPERIMENTS)]
-    for item in DOOM_SETS:
-        args += ["--set", item]
-    result = CliRunner().invoke(app, args)
+    # DOOM_SETS as a budget of the real grids, so that the table finds the run as the oprl grid's seed 0
+    experiments = tmp_path / "experiments.toml"
+    data = tomllib.loads(EXPERIMENTS.read_text())
+    data["doom"]["budgets"]["tiny"] = dict(parse_set(item) for item in DOOM_SETS)
+    experiments.write_text(tomli_w.dumps(data))
+    args = ["train", "--env", "doom", "--scheme", "oprl", "--budget", "tiny", "--tracking-uri", store]
+    result = CliRunner().invoke(app, [*args, "--experiments", str(experiments)])
     assert result.exit_code == 0, result.output
     client = MlflowClient(store)
     (run,) = client.search_runs([client.get_experiment_by_name("oprl-doom").experiment_id])
@@ -257,13 +263,18 @@ def test_doom_train_eval_record_and_table(store, tmp_path):
     out = tmp_path / "results"
     result = CliRunner().invoke(
         app,
-        ["table", "--env", "doom", "--budget", "quick", "--out", str(out), "--tracking-uri", store,
-         "--experiments", str(EXPERIMENTS)],
+        ["table", "--env", "doom", "--budget", "tiny", "--out", str(out), "--tracking-uri", store,
+         "--experiments", str(experiments)],
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     table3 = (out / "doom" / "table3.md").read_text()
     assert "scripted reference agent" in table3 and "84" in table3  # the paper's OP-RL kills, beside ours
     assert all((out / "doom" / name).exists() for name in ("fig8a.png", "fig8b.png", "fig10.png", "README.md"))
+    # OP-RL's weights per run, and its balancer diagnostics over training (issue 16, item 1)
+    weights = (out / "doom" / "weights.md").read_text()
+    row = re.search(r"\| M4-K2\s+\|\s+0 \|\s+(\d+) \|", weights)
+    assert row and "corr(health, w_kills)" in weights, weights
+    assert (out / "doom" / "balancer.png").exists()
 
 
 def test_record_refuses_an_env_without_frames(store):

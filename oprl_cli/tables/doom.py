@@ -9,6 +9,7 @@ from typing import Any
 import pandas as pd
 
 from oprl_cli import paper
+from oprl_cli.ablation import plot_balancer
 from oprl_cli.collect import MISSING, Cell, Collected, collect
 from oprl_cli.config import RunConfig
 from oprl_cli.stats import fmt_interval
@@ -81,6 +82,31 @@ def doom_baselines(col: Collected) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def doom_weights(tracker: RunSource, col: Collected) -> pd.DataFrame:
+    """Per OP-RL run, the learned weights along its greedy episodes (issue 16's Doom targets: weights that
+    are not constant, std >= 0.1 over the rewarded steps; w_km rising with health, as in Fig. 10)."""
+    rows = []
+    for cell in col.grid("oprl"):
+        for _, run in cell.runs.sort_values("seed").iterrows():
+            trace = pd.read_csv(io.StringIO(tracker.download_text(run["run_id"], "eval_trace.csv")))
+            hit = trace[(trace[[f"r_{name}" for name in DOOM_OBJECTIVES]] > 0).any(axis=1)]
+            low, high = hit[hit["health"] < 50]["w_kills"], hit[hit["health"] >= 50]["w_kills"]
+            corr = hit["health"].corr(hit["w_kills"]) if len(hit) > 2 and hit["w_kills"].std() > 0 else float("nan")
+            row: dict[str, Any] = {"setting": cell.setting, "seed": int(run["seed"]), "rewarded steps": len(hit)}
+            for name in DOOM_OBJECTIVES:
+                row[f"w_{name} mean"] = _two(hit[f"w_{name}"].mean())
+                row[f"w_{name} std"] = _two(hit[f"w_{name}"].std(ddof=0))
+            row["w_kills, health < 50"] = _two(low.mean())
+            row["w_kills, health >= 50"] = _two(high.mean())
+            row["corr(health, w_kills)"] = _two(corr)
+            rows.append(row)
+    return pd.DataFrame(rows) if rows else pd.DataFrame({"setting": [MISSING]})
+
+
+def _two(value: float) -> str:
+    return MISSING if pd.isna(value) else f"{value:.2f}"
+
+
 def plot_weights_vs_state(tracker: RunSource, col: Collected, path: Path) -> str:
     """Fig. 10 analogue: OP-RL's learned w_km, w_cc, w_cm against health (colour: ammo) along its greedy
     evaluation episodes, at the steps where that objective was rewarded (grey: every step)."""
@@ -128,6 +154,11 @@ def doom_tables(
             "Baselines: main-only gamma sweep, fixed weights [w_km, w_cc, w_cm], OP-RL (greedy evaluation)",
             doom_baselines(col),
         ),
+        "weights": (
+            "OP-RL's learned weights at the rewarded steps of its greedy episodes, per run (the paper's Fig. 10: "
+            "w_km rises with health, w_cm falls)",
+            doom_weights(tracker, col),
+        ),
     }
     out.mkdir(parents=True, exist_ok=True)
     plot_curves(
@@ -143,12 +174,18 @@ def doom_tables(
         out / "fig8b.png",
     )
     fig10 = plot_weights_vs_state(tracker, col, out / "fig10.png")
+    balanced = plot_balancer(tracker, col.grid("oprl"), out / "balancer.png", "kills", "health")
     figures = {
         "fig8a.png": "Fig. 8a: training kills per episode, OP-RL vs main-only gammas (mean and 95% bootstrap band over seeds)",
         "fig8b.png": "Fig. 8b: training kills per episode, OP-RL vs fixed weights",
         "fig10.png": "Fig. 10 analogue: OP-RL's weights against health (colour: ammo) at kills, clips and medkits; "
         + fig10,
     }
+    if balanced:
+        figures["balancer.png"] = (
+            "OP-RL's balancer over training (seed 0 of " + balanced + "): the Pareto-only share of the ordered "
+            "pairs, the largest logit gap, and w_kills at the buffer's kills by health"
+        )
     return TableSet("doom", budget, tables, figures, col.notes, provenance(tracker, col), links=run_links(tracker, col))
 
 
