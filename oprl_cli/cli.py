@@ -258,24 +258,37 @@ def eval_(
 
 
 class SweepDisplay:
-    """One live view: overall progress, and per running child its env steps and main objective."""
+    """One live view: overall progress, and per running child its env steps and main objective. When
+    stdout is not a terminal (nohup, CI logs, a pipe; `plain`), plain lines instead: each child's tenths
+    of its budget as `oprl train` prints them, and one line per child that ends or is skipped."""
 
-    def __init__(self, total: int):
+    def __init__(self, total: int, plain: bool = False):
         self.progress = Progress(
             TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(), TextColumn("children"), TimeElapsedColumn()
         )
         self.task = self.progress.add_task("sweep", total=total)
         self.running: dict[str, dict[str, Any]] = {}
+        self.total, self.done = total, 0
+        self.lines: dict[str, _ProgressLines] | None = {} if plain else None
 
     def on_event(self, event: dict[str, Any]) -> None:
         name, kind = event["run"], event["kind"]
         if kind == "start":
             self.running[name] = {"env_steps": 0, "total_steps": event["total_steps"], "main": 0.0, "main_name": "main"}
+            if self.lines is not None:
+                self.lines[name] = _ProgressLines(name, event["total_steps"])
         elif kind == "progress" and name in self.running:
             self.running[name].update({k: event[k] for k in ("env_steps", "total_steps", "main", "main_name")})
+            if self.lines is not None and name in self.lines:
+                self.lines[name].update(event)
         elif kind in ("end", "skipped"):
             self.running.pop(name, None)
             self.progress.advance(self.task)
+            self.done += 1
+            if self.lines is not None:
+                self.lines.pop(name, None)
+                what = event.get("status", "") if kind == "end" else "skipped (already finished or running)"
+                console.print(f"[{self.done}/{self.total} children] {name}: {what}", markup=False, soft_wrap=True)
 
     def __rich__(self) -> Any:
         from rich.console import Group
@@ -352,7 +365,7 @@ def compare(
         runner = RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
     except ConfigError as exc:
         raise fail(str(exc)) from None
-    display = SweepDisplay(len(children))
+    display = SweepDisplay(len(children), plain=not console.is_terminal)
     command = shlex.join(["oprl", *sys.argv[1:]])
     where = f"Ray ({runner.info['ray_address']}, {runner.info['ray_nodes']} node(s))" if backend == "ray" else "local"
     console.print(
@@ -367,7 +380,8 @@ def compare(
     # Ctrl-C / `kill -INT` stop the sweep even when started where SIGINT is ignored (a background job)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        with Live(display, console=console, refresh_per_second=4, transient=False):
+        live = Live(display, console=console, refresh_per_second=4, transient=False)
+        with live if console.is_terminal else contextlib.nullcontext():
             result = run_sweep(what, env, budget, children, tracker, runner, command, display.on_event, population)
     except KeyboardInterrupt:
         raise fail(

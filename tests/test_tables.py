@@ -134,6 +134,10 @@ def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure
     result = CliRunner().invoke(app, [*argv, "--tracking-uri", store, "--experiments", str(path)])
     assert result.exit_code == 0, result.output
     assert "1 finished (0 of them resumed), 0 skipped" in " ".join(result.output.split())
+    # not a terminal: plain lines, the child's tenths of its budget and its end, no live display
+    name = "delivery__oprl-before-fixes__M12-K6__s0"
+    assert f"{name}: 400/400 env steps (100%)" in result.output, result.output
+    assert f"[1/1 children] {name}: FINISHED" in result.output and "━" not in result.output
     ts = delivery_tables(Tracker(store), "tiny", tmp_path, path)
     table = ts.tables["ablation"][1].set_index("configuration")
     assert table.index.tolist() == [
