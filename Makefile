@@ -1,7 +1,7 @@
 # `make run`: the main job on the embedded default, a first look at the method (issue 18): one setting of
 # each scheme of the paper's charging & delivery grid (main-only gamma 0.95, fixed [0.5, 0.5], eq. (10)
-# with delta 9, OP-RL), 3 seeds each, at the medium budget (100,000 env steps a run, where main-only and
-# eq. (10) have converged), tracked in ./mlruns/, then its tables and figures in results/first-look/.
+# with delta 9, OP-RL), 3 seeds each, at the medium budget (100,000 env steps a run, where main-only has
+# converged; eq. (10) is still climbing), tracked in ./mlruns/, then its tables and figures in results/first-look/.
 # The whole grid: `oprl compare baselines --budget paper` (results/delivery/ comes from that budget).
 # `make test`: lint, the type check (mypy: the package, strict on balance/learners/trainer) and the test
 # suite. Both set up .venv first, from requirements.lock.
