@@ -12,6 +12,7 @@ import gymnasium as gym
 import envs  # noqa: F401  (registers the oprl/* ids, also in spawned workers)
 from envs import mo
 from oprl_cli.balance.rules import RULES
+from oprl_cli.balance.weight_net import initial_main_bias
 from oprl_cli.config import ConfigError, RunConfig
 from oprl_cli.env_info import EnvInfo, check_weights, env_info
 from oprl_cli.learners.networks import is_vector, obs_encoder
@@ -121,6 +122,9 @@ def check_config(cfg: RunConfig) -> EnvInfo:
                 f"scheme.rule: {cfg.scheme.rule} reads the feature(s) {', '.join(missing)}, which env {cfg.env!r} "
                 f"does not have (it has {', '.join(info.feature_names) or 'none'})"
             )
+    oprl = cfg.scheme.oprl
+    if cfg.scheme.name == "oprl" and oprl.initial_main_weight and oprl.logit_bound and info.reward_dim > 1:
+        initial_main_bias(oprl.initial_main_weight, info.reward_dim, oprl.logit_bound)
     if cfg.learner == "dqn" and not is_vector(info.observation_space):
         raise ConfigError(f"learner: dqn needs a flat vector observation; env {cfg.env!r} has images: use a2c")
     return info

@@ -98,12 +98,13 @@ def test_a_logit_bound_keeps_every_gap_below_twice_the_bound():
     scheme = make_scheme(SchemeConfig(name="oprl", oprl=cfg), DELIVERY, np.random.default_rng(0))
     w = scheme.weights(obs_with_battery(1, 19), torch.tensor([0, 3]))
     assert torch.allclose(w[:, 0], torch.tensor([0.9, 0.9]))
+    # a start the bound cannot reach is refused before any run starts (registry.check_config)
+    from oprl_cli.config import RunConfig
+    from oprl_cli.registry import check_config
+
+    unreachable = SchemeConfig(name="oprl", oprl=OPRLConfig(initial_main_weight=0.999, logit_bound=3.0))
     with pytest.raises(ConfigError, match="initial_main_weight: 0.999 needs a logit of 6.91, beyond"):
-        make_scheme(
-            SchemeConfig(name="oprl", oprl=OPRLConfig(initial_main_weight=0.999, logit_bound=3.0)),
-            DELIVERY,
-            np.random.default_rng(0),
-        )
+        check_config(RunConfig(scheme=unreachable))
 
 
 DOOM = EnvInfo(

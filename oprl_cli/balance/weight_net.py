@@ -15,6 +15,21 @@ from oprl_cli.config import ConfigError
 from oprl_cli.learners.networks import mlp, obs_encoder
 
 
+def initial_main_bias(weight: float, reward_dim: int, logit_bound: float = 0.0) -> float:
+    """The output bias of the main objective that starts the net at w_main = `weight` (the others' 0):
+    the log-odds log(p (d - 1) / (1 - p)), taken back through the bound b * tanh(z / b) when there is one.
+    A ConfigError when the bound cannot reach it (registry.check_config asks before a run starts)."""
+    logit = math.log(weight * (reward_dim - 1) / (1 - weight))
+    if logit_bound <= 0:
+        return logit
+    if abs(logit) >= logit_bound:
+        raise ConfigError(
+            f"scheme.oprl.initial_main_weight: {weight} needs a logit of {logit:.2f}, beyond "
+            f"scheme.oprl.logit_bound = {logit_bound:g} ({reward_dim} objectives); lower one or raise the other"
+        )
+    return logit_bound * math.atanh(logit / logit_bound)
+
+
 class WeightNet(nn.Module):
     """Shaped like the policy network with the (one-hot) action appended to the state
     (Appendix C-A); a softmax output keeps w_i in [0, 1] with sum_i w_i = 1 (eq. (4))."""
@@ -43,14 +58,7 @@ class WeightNet(nn.Module):
             assert isinstance(last, nn.Linear)  # mlp() ends with the output layer
             nn.init.zeros_(last.weight)
             bias = torch.zeros(reward_dim)
-            bias[0] = math.log(initial_main_weight * (reward_dim - 1) / (1 - initial_main_weight))
-            if logit_bound > 0:  # the bias is taken through the bound (see `logits`): invert it
-                if abs(bias[0]) >= logit_bound:
-                    raise ConfigError(
-                        f"scheme.oprl.initial_main_weight: {initial_main_weight} needs a logit of {bias[0]:.2f}, "
-                        f"beyond scheme.oprl.logit_bound = {logit_bound:g}; lower one or raise the other"
-                    )
-                bias[0] = logit_bound * math.atanh(bias[0] / logit_bound)
+            bias[0] = initial_main_bias(initial_main_weight, reward_dim, logit_bound)
             last.bias.data.copy_(bias)
 
     def logits(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
