@@ -380,8 +380,8 @@ def compare(
     # Ctrl-C / `kill -INT` stop the sweep even when started where SIGINT is ignored (a background job)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        live = Live(display, console=console, refresh_per_second=4, transient=False)
-        with live if console.is_terminal else contextlib.nullcontext():
+        live = Live(display, console=console, refresh_per_second=4, transient=False) if display.lines is None else None
+        with live or contextlib.nullcontext():
             result = run_sweep(what, env, budget, children, tracker, runner, command, display.on_event, population)
     except KeyboardInterrupt:
         raise fail(
