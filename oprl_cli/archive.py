@@ -2,7 +2,7 @@
 
 `oprl export` writes, for every FINISHED child run of one env and budget and for their sweep runs: the
 run's name, status, start time, tags, params and final metrics, the small artifacts the tables open
-(`ARTIFACTS`, each up to `MAX_ARTIFACT_BYTES`), and every metric history, downsampled to about
+(`ARTIFACTS`; the policy only up to `MAX_POLICY_BYTES`), and every metric history, downsampled to about
 `MAX_POINTS` points (always keeping the last `KEEP_LAST` points, the minimum and the maximum, so what
 the tables compute from a history — its last episodes, its best value — is exact). One gzip'd JSON
 file, written deterministically (sorted, no timestamp in the gzip header), a few MB for a paper sweep.
@@ -32,8 +32,9 @@ from oprl_cli.tracking import Tracker
 FORMAT = 1
 ARTIFACTS = ("config.toml", "eval_trace.csv", "policy.pt")
 """What the tables open: the run's config, its greedy trace, its policy (delivery's policy maps)."""
-MAX_ARTIFACT_BYTES = 256_000
-"""Larger artifacts (e.g. Doom's CNN policy) are left out; no table opens them."""
+MAX_POLICY_BYTES = 256_000
+"""A larger policy (Doom's CNN) is left out: no table opens it. The config and the trace are always kept,
+whatever their size (a Doom trace of 5 x 1,000 greedy steps is ~360 kB of CSV, ~10x smaller gzip'd)."""
 MAX_POINTS, KEEP_LAST = 200, 20
 
 
@@ -53,7 +54,7 @@ def _record(tracker: Tracker, run: Any) -> dict[str, Any]:
     artifacts = {}
     listed = {a.path: a.file_size for a in tracker.client.list_artifacts(rid)}
     for name in ARTIFACTS:
-        if name in listed and (listed[name] or 0) <= MAX_ARTIFACT_BYTES:
+        if name in listed and (name != "policy.pt" or (listed[name] or 0) <= MAX_POLICY_BYTES):
             artifacts[name] = base64.b64encode(tracker.download_bytes(rid, name)).decode()
     return {
         "run_id": rid,

@@ -9,7 +9,9 @@ import re
 import pytest
 from conftest import ROOT, flat, oprl_cli
 
-from oprl_cli.archive import KEEP_LAST, MAX_POINTS, downsample
+from oprl_cli.archive import KEEP_LAST, MAX_POINTS, MAX_POLICY_BYTES, Archive, downsample, export
+from oprl_cli.runner import experiment_name
+from oprl_cli.tracking import Tracker
 
 COMMITTED = sorted(ROOT.glob("results/**/runs*.json.gz"))
 
@@ -80,3 +82,25 @@ def test_exporting_an_empty_store_says_so_and_writes_nothing(tmp_path, store):
     result = oprl_cli("export", "--budget", "paper", "--out", str(out), "--tracking-uri", store)
     assert result.returncode == 2 and "no FINISHED run of delivery at budget 'paper'" in flat(result.stderr)
     assert not out.exists() and not any(p.name.startswith(".") for p in tmp_path.iterdir() if p.is_file())
+
+
+def test_a_large_trace_is_exported_and_only_a_large_policy_is_left_out(tmp_path, store):
+    """A Doom OP-RL run's greedy trace (5 x 1,000 steps) outgrew the old cap on every artifact and the
+    tables could not be rebuilt from its archive; the cap is the policy's alone."""
+    tracker = Tracker(store)
+    trace = "step,kills,w_kills\n" + "".join(f"{i},{i % 3},0.5\n" for i in range(MAX_POLICY_BYTES // 8))
+    assert len(trace) > MAX_POLICY_BYTES
+    for name, policy in (("small", b"p" * 10), ("large", b"p" * (MAX_POLICY_BYTES + 1))):
+        handle = tracker.start_run(experiment_name("doom"), name, {"budget": "tiny", "config_hash": name}, {})
+        handle.log_text("seed = 0\n", "config.toml")
+        handle.log_text(trace, "eval_trace.csv")
+        handle.log_bytes(policy, "policy.pt")
+        handle.finish("FINISHED")
+    out = tmp_path / "runs.json.gz"
+    assert export(tracker, "doom", "tiny", out) == 2
+    archive = Archive(out)
+    for record in archive.records.values():
+        rid = record["run_id"]
+        assert archive.download_text(rid, "eval_trace.csv") == trace
+        assert archive.download_text(rid, "config.toml") == "seed = 0\n"
+        assert ("policy.pt" in record["artifacts"]) == (record["run_name"] == "small")
