@@ -349,8 +349,9 @@ def compare(
     """
     from rich.live import Live
 
+    from oprl_cli.backends import LocalBackend, RayBackend
     from oprl_cli.experiments import expand
-    from oprl_cli.sweep import Child, LocalBackend, RayBackend, run_sweep
+    from oprl_cli.sweep import Child, run_sweep
 
     if workers is not None and workers < 1:
         raise fail(f"--workers {workers}: must be >= 1")

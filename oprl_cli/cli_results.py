@@ -19,7 +19,7 @@ from oprl_cli.cli_common import (
     print_browse,
     rich_table,
 )
-from oprl_cli.config import ConfigError
+from oprl_cli.config import CLAUSES, ConfigError, parse_set
 from oprl_cli.names import TableFormat
 
 
@@ -196,21 +196,36 @@ def clauses(
         Path | None, typer.Option(help="First save BUFFER from this checkpoint of an OP-RL run (ckpt-*.pt).")
     ] = None,
     seeds: Annotated[int, typer.Option(min=1, help="Fresh weight nets per clause setting.")] = 3,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="A scheme.oprl setting of the refit, path=value (repeatable)."),
+    ] = None,
+    only: Annotated[
+        list[str] | None, typer.Option(help=f"Fit only these clause settings (repeatable): {', '.join(CLAUSES)}.")
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="Also write the table as markdown.")] = None,
 ) -> None:
     """Refit OP-RL's weight net on one saved buffer with both OP-Pareto clauses, the absolute one only and
     the Pareto-only one only: which clause moves which weight (the controlled test of `balance/probe.py`).
+    The refit takes the env's OP-RL settings of experiments.toml, changed by --set.
 
     Example: oprl clauses results/delivery/buffers/all-fixes-s0.npz --out results/delivery/clauses.md
     """
     from oprl_cli.balance.probe import refit_by_clause, save_buffer
+    from oprl_cli.experiments import resolve
 
     try:
+        overrides = dict(parse_set(item) for item in set_ or [])
+        if bad := sorted(k for k in overrides if not k.startswith("scheme.oprl.")):
+            raise ConfigError(f"--set {bad[0]}: a refit takes scheme.oprl.* settings only")
+        if bad := sorted(set(only or []) - set(CLAUSES)):
+            raise ConfigError(f"--only {bad[0]}: not a clause setting; allowed: {', '.join(CLAUSES)}")
+        cfg = resolve(env, "quick", overrides).scheme.oprl
         if from_checkpoint is not None:
             buffer.parent.mkdir(parents=True, exist_ok=True)
             steps = save_buffer(from_checkpoint, buffer)
             console.print(f"saved the buffer of {from_checkpoint} (env step {steps:,}) to {buffer}", markup=False)
-        frame = refit_by_clause(buffer, env, seeds)
+        frame = refit_by_clause(buffer, env, seeds, cfg, only or list(CLAUSES))
     except ConfigError as exc:
         raise fail(str(exc)) from None
     frame = frame.round(3)
@@ -218,5 +233,7 @@ def clauses(
     console.print(rich_table(title, frame))
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(f"# {title}\n\n`oprl clauses {buffer} --seeds {seeds}`\n\n{frame.to_markdown(index=False)}\n")
+        flags = " ".join([f"--env {env}", f"--seeds {seeds}", *(f"--set {s}" for s in set_ or [])])
+        flags += "".join(f" --only {c}" for c in only or [])
+        out.write_text(f"# {title}\n\n`oprl clauses {buffer} {flags}`\n\n{frame.to_markdown(index=False)}\n")
         console.print(f"wrote {out}", markup=False)

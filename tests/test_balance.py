@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import flat, oprl_cli
 from gymnasium import spaces
 
 from oprl_cli.balance import Trajectory, make_scheme
@@ -302,3 +303,20 @@ def test_probe_refits_a_saved_buffer_under_each_clause(tmp_path):
         probe.save_buffer(tmp_path / "bad.pt", tmp_path / "x.npz")
     with pytest.raises(ConfigError, match="x.npz: not a saved OP-RL buffer"):
         probe.load_buffer(tmp_path / "x.npz")
+
+    # the command: a refit setting by --set, one clause setting by --only, the command line in the file
+    out = tmp_path / "clauses.md"
+    args = ("clauses", str(tmp_path / "buffer.npz"), "--seeds", "1", "--out", str(out))
+    done = oprl_cli(*args, "--set", "scheme.oprl.weight_updates=50", "--only", "pareto-only")
+    assert done.returncode == 0, done.stderr
+    text = out.read_text()
+    assert "--env delivery --seeds 1 --set scheme.oprl.weight_updates=50 --only pareto-only`" in text
+    assert "| pareto-only |" in text and "| op-pareto |" not in text and "| absolute |" not in text
+    for bad, message in (
+        (("--set", "dqn.learning_rate=1"), "--set dqn.learning_rate: a refit takes scheme.oprl.* settings only"),
+        (("--set", "scheme.oprl.weight_updates=0"), "scheme.oprl.weight_updates"),
+        (("--only", "both"), "--only both: not a clause setting; allowed: op-pareto, absolute, pareto-only"),
+    ):
+        refused = oprl_cli(*args, *bad)
+        assert refused.returncode == 2 and message in flat(refused.stderr), refused.stderr
+        assert len(refused.stderr.strip().splitlines()) == 1 and "Traceback" not in refused.stderr

@@ -21,8 +21,9 @@ from conftest import flat, oprl_cli
 from mlflow.tracking import MlflowClient
 from test_sweep import tiny_experiments
 
+from oprl_cli.backends import RayBackend
 from oprl_cli.experiments import expand
-from oprl_cli.sweep import Child, RayBackend, run_sweep
+from oprl_cli.sweep import Child, run_sweep
 from oprl_cli.tracking import Tracker
 
 # Only the tests that start Ray need it; the tracking-server tests and the missing-Ray message run without it.

@@ -1,16 +1,19 @@
 """Grid expansion and validation, and real sweeps on the local process pool with a real store."""
 
 import os
+import subprocess
+import sys
 import tomllib
 
 import pytest
 import tomli_w
-from conftest import EXPERIMENTS
+from conftest import EXPERIMENTS, ROOT
 from mlflow.tracking import MlflowClient
 
+from oprl_cli.backends import LocalBackend
 from oprl_cli.config import ConfigError
 from oprl_cli.experiments import expand
-from oprl_cli.sweep import Child, LocalBackend, run_sweep
+from oprl_cli.sweep import Child, run_sweep
 from oprl_cli.tracking import Tracker
 
 TINY_DEFAULTS = {
@@ -181,6 +184,38 @@ def test_a_child_that_raises_is_failed_and_the_others_finish(tmp_path, store):
     # a rerun retries the failed child only
     again = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(1), "test")
     assert {r.grid: r.status for r in again.results} == {"broken": "FAILED", "oprl": "SKIPPED"}
+
+
+def test_workers_running_other_code_than_the_driver_run_nothing_and_a_rerun_picks_the_children_up(
+    tmp_path, store, monkeypatch
+):
+    """An edited checkout under a running sweep once failed its later children mid-import (a module read
+    after the edit met a config built by the old code). Each payload now carries the driver's code
+    fingerprint; here the driver's is planted (as if the checkout had changed since it started), the real
+    spawned workers refuse, no run is made, and a rerun under matching code trains them."""
+    import oprl_cli.sweep as sweep
+
+    children = children_of(tmp_path, ["main"], seeds=(0,))[:2]
+    monkeypatch.setattr(sweep, "source_fingerprint", lambda: "0" * 16)
+    first = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(2), "test")
+    assert [r.status for r in first.results] == ["FAILED", "FAILED"]
+    assert all("is not the sweep driver's (0000000000000000)" in r.error for r in first.results)
+    assert all("checkout changed after the sweep started" in r.error for r in first.results)
+    assert child_runs(store)[1] == {}  # no half-made child run
+    monkeypatch.undo()
+    again = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(2), "test")
+    assert [r.status for r in again.results] == ["FINISHED", "FINISHED"]
+
+
+def test_a_worker_loads_all_the_code_a_child_can_need_up_front_and_no_front_end():
+    probe = (
+        "import sys; from oprl_cli.backends.child import source_fingerprint, worker_code; fp = worker_code(); "
+        "need = ['oprl_cli.balance.oprl', 'oprl_cli.balance.weight_net', 'oprl_cli.recording', 'envs.doom.env']; "
+        "print(all(m in sys.modules for m in need), 'oprl_cli.cli' in sys.modules, fp == source_fingerprint())"
+    )
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["True", "False", "True"]
 
 
 def test_the_papers_doom_grid_expands_to_14_settings_times_3_seeds():

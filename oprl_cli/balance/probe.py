@@ -55,7 +55,9 @@ def load_buffer(path: Path) -> TrajectoryBuffer:
     return buffer
 
 
-def refit_by_clause(path: Path, env: str, seeds: int = 3, cfg: OPRLConfig | None = None) -> pd.DataFrame:
+def refit_by_clause(
+    path: Path, env: str, seeds: int = 3, cfg: OPRLConfig | None = None, clause_settings: list[str] | None = None
+) -> pd.DataFrame:
     """One row per (clauses, torch seed): the pairs fitted, the weights by state bin after one WeightUpdate
     of a fresh net on the buffer saved at `path`, the largest logit gap, and the share of ALL ordered pairs
     the fit reproduces. The net is built for `env` at its default settings (its observation bounds scale the
@@ -69,7 +71,7 @@ def refit_by_clause(path: Path, env: str, seeds: int = 3, cfg: OPRLConfig | None
     pairs, returns = buffer.ordered_pairs(), buffer.return_matrix()
     absolute = by_absolute_clause(returns, pairs)
     rows = []
-    for clauses in CLAUSES:
+    for clauses in clause_settings or CLAUSES:
         for seed in range(seeds):
             torch.manual_seed(seed)
             scheme = OPRL(dataclasses.replace(base, clauses=clauses), info, np.random.default_rng(seed))
