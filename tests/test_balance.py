@@ -304,6 +304,20 @@ def test_probe_refits_a_saved_buffer_under_each_clause(tmp_path):
     with pytest.raises(ConfigError, match="x.npz: not a saved OP-RL buffer"):
         probe.load_buffer(tmp_path / "x.npz")
 
+    # a Dict observation (Doom's screen + features) round-trips too, one array per entry
+    doom = TrajectoryBuffer(4)
+    for n in (2, 3):
+        obs = {
+            "screen": np.full((n, 1, 4, 4), n, np.uint8),
+            "features": np.arange(n * 5, dtype=np.float32).reshape(n, 5),
+        }
+        doom.add(Trajectory(obs, np.arange(n, dtype=np.int64), np.eye(3, dtype=np.float32)[:n]))
+    torch.save({"format": 2, "env_steps": 7, "scheme": {"buffer": doom.state_dict()}}, tmp_path / "doom.pt")
+    assert probe.save_buffer(tmp_path / "doom.pt", tmp_path / "doom.npz") == 7
+    for (oa, aa, ra), (ob, ab, rb) in zip(probe.load_buffer(tmp_path / "doom.npz").rows, doom.rows, strict=True):
+        assert oa.keys() == ob.keys() and all(np.array_equal(oa[k], ob[k]) for k in oa)
+        assert np.array_equal(aa, ab) and np.array_equal(ra, rb)
+
     # the command: a refit setting by --set, one clause setting by --only, the command line in the file
     out = tmp_path / "clauses.md"
     args = ("clauses", str(tmp_path / "buffer.npz"), "--seeds", "1", "--out", str(out))

@@ -19,6 +19,7 @@ import torch
 from oprl_cli.balance.buffer import TrajectoryBuffer
 from oprl_cli.balance.op_pareto import by_absolute_clause
 from oprl_cli.config import CLAUSES, ConfigError, OPRLConfig
+from oprl_cli.obs import concat, index
 
 
 def save_buffer(checkpoint: Path, out: Path) -> int:
@@ -27,15 +28,17 @@ def save_buffer(checkpoint: Path, out: Path) -> int:
     try:
         state = torch.load(checkpoint, map_location="cpu", weights_only=False)
         buf = state["scheme"]["buffer"]
+        obs, actions, rewards = (concat([row[k] for row in buf["rows"]]) for k in range(3))
+        offsets = np.concatenate([[0], np.cumsum([len(row[1]) for row in buf["rows"]])])
+        returns, env_steps = np.stack(buf["returns"]), int(state["env_steps"])
     except Exception as exc:
         raise ConfigError(f"{checkpoint}: not an OP-RL checkpoint ({type(exc).__name__}: {exc})") from None
-    obs, actions, rewards = (np.concatenate([row[k] for row in buf["rows"]]) for k in range(3))
-    offsets = np.concatenate([[0], np.cumsum([len(row[1]) for row in buf["rows"]])])
+    # a Dict observation (Doom's screen + features) is saved as one array per entry: obs/<key>
+    entries = {f"obs/{k}": v for k, v in obs.items()} if isinstance(obs, dict) else {"obs": obs}
     np.savez_compressed(
-        out, returns=np.stack(buf["returns"]), obs=obs, actions=actions, rewards=rewards, offsets=offsets,
-        env_steps=state["env_steps"],
-    )  # fmt: skip
-    return int(state["env_steps"])
+        out, returns=returns, actions=actions, rewards=rewards, offsets=offsets, env_steps=env_steps, **entries
+    )
+    return env_steps
 
 
 def load_buffer(path: Path) -> TrajectoryBuffer:
@@ -43,9 +46,12 @@ def load_buffer(path: Path) -> TrajectoryBuffer:
     try:
         data = np.load(path)
         offsets = data["offsets"]
+        keys = [k.removeprefix("obs/") for k in data.files if k.startswith("obs/")]
+        obs = {k: data[f"obs/{k}"] for k in keys} if keys else data["obs"]
+        actions, rewards = data["actions"], data["rewards"]
         rows = [
-            tuple(data[k][offsets[i] : offsets[i + 1]] for k in ("obs", "actions", "rewards"))
-            for i in range(len(offsets) - 1)
+            (index(obs, slice(a, b)), actions[a:b], rewards[a:b])
+            for a, b in zip(offsets[:-1], offsets[1:], strict=True)
         ]
         returns = list(data["returns"].astype(np.float64))
     except (OSError, KeyError, ValueError) as exc:
