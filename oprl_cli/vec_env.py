@@ -25,6 +25,11 @@ def step_ticks(infos: list[dict[str, Any]]) -> np.ndarray:
     return np.array([info.get("ticks", 1) for info in infos], dtype=np.float32)
 
 
+def _batch_of_one(obs: obs_util.Obs) -> obs_util.Obs:
+    """A batch of one observation: a copy with a leading axis, as `obs_util.stack([obs])` makes."""
+    return obs_util.tree_map(lambda value: np.array(value)[None], obs)
+
+
 class StepBatch(NamedTuple):
     obs: obs_util.Obs
     """Next observations; the reset observation where an episode just ended."""
@@ -57,6 +62,8 @@ class SyncVecEnv:
         return obs_util.stack([o for o, _ in results]), [i for _, i in results]
 
     def step(self, actions: np.ndarray) -> StepBatch:
+        if self.num_envs == 1:
+            return self._step_one(actions[0])
         obs, final, rewards, terms, truncs, infos, resets = [], [], [], [], [], [], []
         for env, action in zip(self.envs, actions, strict=True):
             o, r, term, trunc, info = env.step(action)
@@ -78,6 +85,24 @@ class SyncVecEnv:
             obs_util.stack(final),
             infos,
             resets,
+        )
+
+    def _step_one(self, action: Any) -> StepBatch:
+        """`step` of a single env, the same batch without the lists and stacks (a population steps one
+        env per member: the general path's wrapping cost ~2x the delivery env's own step)."""
+        env = self.envs[0]
+        o, r, term, trunc, info = env.step(action)
+        final, reset_info = o, None
+        if term or trunc:
+            o, reset_info = env.reset()
+        return StepBatch(
+            _batch_of_one(o),
+            np.array(r, dtype=np.float32)[None],
+            np.array([term], dtype=bool),
+            np.array([trunc], dtype=bool),
+            _batch_of_one(final),
+            [info],
+            [reset_info],
         )
 
     def snapshot(self) -> bytes | None:
