@@ -120,3 +120,35 @@ def test_stacked_q_gradients_land_in_flat_grad_bit_for_bit():
         before = q(x).detach()
         opt.step(torch.ones(5, dtype=torch.bool))
         assert not torch.equal(q(x).detach(), before)  # the leaves see the step
+
+
+def test_the_one_env_fast_paths_give_the_general_paths_batches_and_rows():
+    """A population steps one env per member; its vector-env step and replay write skip the general
+    path's lists and fancy indexing, and must give exactly what that path gives."""
+    from oprl_cli.buffers import ReplayBuffer
+    from oprl_cli.vec_env import make_vec_env
+
+    cfg = tiny()
+    fast, general = make_vec_env(cfg), make_vec_env(cfg)
+    assert fast.num_envs == 1
+    general.num_envs = 2  # any count but 1 takes the general path (it iterates over the envs themselves)
+    transitions, obs, episodes = [], fast.reset(0)[0], 0
+    general.reset(0)
+    for a in np.random.default_rng(0).integers(0, 4, size=(400, 1)):
+        step, other = fast.step(a), general.step(a)
+        for field in ("obs", "rewards", "terminated", "truncated", "final_obs"):
+            x, y = getattr(step, field), getattr(other, field)
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), field
+        assert step.infos == other.infos and step.reset_infos == other.reset_infos
+        episodes += int(step.terminated[0] or step.truncated[0])
+        transitions.append((obs, a, step.rewards, step.final_obs, step.terminated, np.ones(1, np.float32)))
+        obs = step.obs
+    assert episodes > 3  # autoresets crossed
+    # the replay: one row per write (the fast path) against two rows per write (the general path)
+    one, two = ReplayBuffer(50, (4,), 2, 2), ReplayBuffer(50, (4,), 2, 2)
+    for t in transitions:
+        one.add(1, *t)
+    for first, second in zip(transitions[::2], transitions[1::2], strict=True):
+        two.add(1, *(np.concatenate([x, y]) for x, y in zip(first, second, strict=True)))
+    for f in ("obs", "next_obs", "actions", "rewards", "terminated", "ticks", "pos", "size"):
+        assert np.array_equal(getattr(one, f), getattr(two, f)), f
