@@ -30,11 +30,11 @@ from oprl_cli.runner import experiment_name
 from oprl_cli.tracking import Tracker
 
 FORMAT = 1
-ARTIFACTS = ("config.toml", "eval_trace.csv", "policy.pt")
-"""What the tables open: the run's config, its greedy trace, its policy (delivery's policy maps)."""
 MAX_POLICY_BYTES = 256_000
-"""A larger policy (Doom's CNN) is left out: no table opens it. The config and the trace are always kept,
-whatever their size (a Doom trace of 5 x 1,000 greedy steps is ~360 kB of CSV, ~10x smaller gzip'd)."""
+ARTIFACTS: dict[str, int | None] = {"config.toml": None, "eval_trace.csv": None, "policy.pt": MAX_POLICY_BYTES}
+"""What the tables open, each with its size cap: the run's config and greedy trace always, whatever their
+size (a Doom trace of 5 x 1,000 greedy steps is ~360 kB of CSV, ~10x smaller gzip'd); its policy
+(delivery's policy maps) up to MAX_POLICY_BYTES: a larger one (Doom's CNN) is left out, no table opens it."""
 MAX_POINTS, KEEP_LAST = 200, 20
 
 
@@ -53,8 +53,8 @@ def _record(tracker: Tracker, run: Any) -> dict[str, Any]:
     rid = run.info.run_id
     artifacts = {}
     listed = {a.path: a.file_size for a in tracker.client.list_artifacts(rid)}
-    for name in ARTIFACTS:
-        if name in listed and (name != "policy.pt" or (listed[name] or 0) <= MAX_POLICY_BYTES):
+    for name, cap in ARTIFACTS.items():
+        if name in listed and (cap is None or (listed[name] or 0) <= cap):
             artifacts[name] = base64.b64encode(tracker.download_bytes(rid, name)).decode()
     return {
         "run_id": rid,

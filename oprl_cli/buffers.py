@@ -47,20 +47,14 @@ class ReplayBuffer:
 
     def add(self, member: int, obs, actions, rewards, next_obs, terminated, ticks) -> None:
         """Add one transition per env (leading axis = envs) to `member`'s buffer."""
-        n = len(actions)
-        if n == 1:  # one env per member (a population): a plain index is ~5x cheaper than a fancy one
-            row = int(self.pos[member])
-            self.obs[member, row], self.next_obs[member, row] = obs[0], next_obs[0]
-            self.actions[member, row], self.rewards[member, row] = actions[0], rewards[0]
-            self.terminated[member, row], self.ticks[member, row] = terminated[0], ticks[0]
-            self.pos[member] = (row + 1) % self.capacity
-            self.size[member] = min(self.size[member] + 1, self.capacity)
-            return
-        rows = (self.pos[member] + np.arange(n)) % self.capacity
+        n, start = len(actions), int(self.pos[member])
+        # a slice where the rows do not wrap (~5x cheaper than fancy indexing: a population writes one
+        # row per member and step), the wrapped index list otherwise
+        rows = slice(start, start + n) if start + n <= self.capacity else (start + np.arange(n)) % self.capacity
         self.obs[member, rows], self.next_obs[member, rows] = obs, next_obs
         self.actions[member, rows], self.rewards[member, rows] = actions, rewards
         self.terminated[member, rows], self.ticks[member, rows] = terminated, ticks
-        self.pos[member] = (self.pos[member] + n) % self.capacity
+        self.pos[member] = (start + n) % self.capacity
         self.size[member] = min(self.size[member] + n, self.capacity)
 
     def indices(self, member: int, batch_size: int, rng: np.random.Generator) -> np.ndarray:

@@ -271,6 +271,11 @@ class SweepDisplay:
         self.total, self.done = total, 0
         self.lines: dict[str, _ProgressLines] | None = {} if plain else None
 
+    @property
+    def plain(self) -> bool:
+        """Plain progress lines (no live display): what `oprl compare` decides from the terminal."""
+        return self.lines is not None
+
     def on_event(self, event: dict[str, Any]) -> None:
         name, kind = event["run"], event["kind"]
         if kind == "start":
@@ -381,7 +386,7 @@ def compare(
     # Ctrl-C / `kill -INT` stop the sweep even when started where SIGINT is ignored (a background job)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        live = Live(display, console=console, refresh_per_second=4, transient=False) if display.lines is None else None
+        live = None if display.plain else Live(display, console=console, refresh_per_second=4, transient=False)
         with live or contextlib.nullcontext():
             result = run_sweep(what, env, budget, children, tracker, runner, command, display.on_event, population)
     except KeyboardInterrupt:

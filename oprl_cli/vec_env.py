@@ -25,6 +25,16 @@ def step_ticks(infos: list[dict[str, Any]]) -> np.ndarray:
     return np.array([info.get("ticks", 1) for info in infos], dtype=np.float32)
 
 
+def _step_and_reset(env: gym.Env, action: Any) -> tuple[Any, Any, Any, bool, bool, dict[str, Any], Any]:
+    """One env's step with the same-step autoreset: (obs, final obs, reward, terminated, truncated, info,
+    reset info or None); obs is the new episode's first where the step ended one."""
+    o, r, term, trunc, info = env.step(action)
+    final, reset_info = o, None
+    if term or trunc:
+        o, reset_info = env.reset()
+    return o, final, r, term, trunc, info, reset_info
+
+
 def _batch_of_one(obs: obs_util.Obs) -> obs_util.Obs:
     """A batch of one observation: a copy with a leading axis, as `obs_util.stack([obs])` makes."""
     return obs_util.tree_map(lambda value: np.array(value)[None], obs)
@@ -64,19 +74,8 @@ class SyncVecEnv:
     def step(self, actions: np.ndarray) -> StepBatch:
         if self.num_envs == 1:
             return self._step_one(actions[0])
-        obs, final, rewards, terms, truncs, infos, resets = [], [], [], [], [], [], []
-        for env, action in zip(self.envs, actions, strict=True):
-            o, r, term, trunc, info = env.step(action)
-            final.append(o)
-            reset_info = None
-            if term or trunc:
-                o, reset_info = env.reset()
-            obs.append(o)
-            rewards.append(r)
-            terms.append(term)
-            truncs.append(trunc)
-            infos.append(info)
-            resets.append(reset_info)
+        steps = [_step_and_reset(env, action) for env, action in zip(self.envs, actions, strict=True)]
+        obs, final, rewards, terms, truncs, infos, resets = (list(field) for field in zip(*steps, strict=True))
         return StepBatch(
             obs_util.stack(obs),
             np.asarray(rewards, dtype=np.float32),
@@ -90,11 +89,7 @@ class SyncVecEnv:
     def _step_one(self, action: Any) -> StepBatch:
         """`step` of a single env, the same batch without the lists and stacks (a population steps one
         env per member: the general path's wrapping cost ~2x the delivery env's own step)."""
-        env = self.envs[0]
-        o, r, term, trunc, info = env.step(action)
-        final, reset_info = o, None
-        if term or trunc:
-            o, reset_info = env.reset()
+        o, final, r, term, trunc, info, reset_info = _step_and_reset(self.envs[0], action)
         return StepBatch(
             _batch_of_one(o),
             np.array(r, dtype=np.float32)[None],
