@@ -32,18 +32,30 @@ FIELDS = ReplaySamples._fields
 
 
 class ReplayBuffer:
-    """Fixed-capacity ring buffers of (s, a, r_vec, s', terminated, ticks), one per member."""
+    """Fixed-capacity ring buffers of (s, a, r_vec, s', terminated, ticks), one per member.
+
+    A transition is ONE float32 row of `data` [P, capacity, width] (s | s' | a | r_vec | terminated | ticks,
+    actions stored exactly as floats): a batch is then one gather of P x batch rows, where six arrays
+    cost six cache misses per sampled transition (the gather was 2.2 of a 45-member update's 17 ms,
+    measured; ~0.3 packed)."""
 
     def __init__(self, capacity: int, obs_shape: tuple[int, ...], reward_dim: int, members: int = 1):
-        self.capacity, self.members = capacity, members
-        self.obs = np.zeros((members, capacity, *obs_shape), dtype=np.float32)
-        self.next_obs = np.zeros((members, capacity, *obs_shape), dtype=np.float32)
-        self.actions = np.zeros((members, capacity), dtype=np.int64)
-        self.rewards = np.zeros((members, capacity, reward_dim), dtype=np.float32)
-        self.terminated = np.zeros((members, capacity), dtype=np.float32)
-        self.ticks = np.ones((members, capacity), dtype=np.float32)  # ones: a checkpoint without ticks loads
+        self.capacity, self.members, self.obs_shape = capacity, members, tuple(obs_shape)
+        d = int(np.prod(obs_shape))
+        widths = {"obs": d, "next_obs": d, "actions": 1, "rewards": reward_dim, "terminated": 1, "ticks": 1}
+        ends = np.cumsum(list(widths.values()))
+        self.columns = {f: slice(int(e - w), int(e)) for (f, w), e in zip(widths.items(), ends, strict=True)}
+        self.data = np.zeros((members, capacity, int(ends[-1])), dtype=np.float32)
+        self.data[..., self.columns["ticks"]] = 1.0  # ones: a checkpoint without ticks loads
         self.pos = np.zeros(members, dtype=np.int64)
         self.size = np.zeros(members, dtype=np.int64)
+
+    def field(self, name: str) -> np.ndarray:
+        """Field `name` of every member's rows, a view [P, capacity, ...] (obs as their shape, scalars 1-D)."""
+        cols = self.data[..., self.columns[name]]
+        if name in ("obs", "next_obs"):
+            return cols.reshape(self.members, self.capacity, *self.obs_shape)
+        return cols if name == "rewards" else cols[..., 0]
 
     def add(self, member: int, obs, actions, rewards, next_obs, terminated, ticks) -> None:
         """Add one transition per env (leading axis = envs) to `member`'s buffer."""
@@ -51,9 +63,13 @@ class ReplayBuffer:
         # a slice where the rows do not wrap (~5x cheaper than fancy indexing: a population writes one
         # row per member and step), the wrapped index list otherwise
         rows = slice(start, start + n) if start + n <= self.capacity else (start + np.arange(n)) % self.capacity
-        self.obs[member, rows], self.next_obs[member, rows] = obs, next_obs
-        self.actions[member, rows], self.rewards[member, rows] = actions, rewards
-        self.terminated[member, rows], self.ticks[member, rows] = terminated, ticks
+        block, c = self.data[member], self.columns
+        block[rows, c["obs"]] = np.reshape(obs, (n, -1))
+        block[rows, c["next_obs"]] = np.reshape(next_obs, (n, -1))
+        block[rows, c["actions"]] = np.reshape(actions, (n, 1))
+        block[rows, c["rewards"]] = rewards
+        block[rows, c["terminated"]] = np.reshape(terminated, (n, 1))
+        block[rows, c["ticks"]] = np.reshape(ticks, (n, 1))
         self.pos[member] = (start + n) % self.capacity
         self.size[member] = min(self.size[member] + n, self.capacity)
 
@@ -63,16 +79,28 @@ class ReplayBuffer:
 
     def gather(self, idx: np.ndarray) -> ReplaySamples:
         """The batch of `idx` [P, batch] (row m: member m's indices): fields [P, batch, ...]."""
-        rows = np.arange(self.members)[:, None]
-        return ReplaySamples(*(torch.from_numpy(getattr(self, f)[rows, idx]) for f in FIELDS))
+        p, b = idx.shape
+        flat = (np.arange(p)[:, None] * self.capacity + idx).ravel()
+        rows = torch.from_numpy(np.take(self.data.reshape(p * self.capacity, -1), flat, axis=0)).view(p, b, -1)
+        c = self.columns
+        return ReplaySamples(
+            rows[..., c["obs"]].reshape(p, b, *self.obs_shape),
+            rows[..., c["actions"].start].long(),
+            rows[..., c["rewards"]],
+            rows[..., c["next_obs"]].reshape(p, b, *self.obs_shape),
+            rows[..., c["terminated"].start],
+            rows[..., c["ticks"].start],
+        )
 
     def member_state(self, member: int) -> dict[str, Any]:
-        state: dict[str, Any] = {f: getattr(self, f)[member].copy() for f in FIELDS}
+        """Member `member`'s rows as one array per field (the format every checkpoint has had)."""
+        state: dict[str, Any] = {f: self.field(f)[member].copy() for f in FIELDS}
+        state["actions"] = state["actions"].astype(np.int64)
         state.update(pos=int(self.pos[member]), size=int(self.size[member]))
         return state
 
     def load_member_state(self, member: int, state: dict[str, Any]) -> None:
         for f in FIELDS:
             if f in state:
-                getattr(self, f)[member] = state[f]
+                self.field(f)[member] = state[f]
         self.pos[member], self.size[member] = state["pos"], state["size"]

@@ -150,5 +150,5 @@ def test_the_one_env_fast_paths_give_the_general_paths_batches_and_rows():
         one.add(1, *t)
     for first, second in zip(transitions[::2], transitions[1::2], strict=True):
         two.add(1, *(np.concatenate([x, y]) for x, y in zip(first, second, strict=True)))
-    for f in ("obs", "next_obs", "actions", "rewards", "terminated", "ticks", "pos", "size"):
-        assert np.array_equal(getattr(one, f), getattr(two, f)), f
+    assert np.array_equal(one.data, two.data) and np.array_equal(one.pos, two.pos)
+    assert np.array_equal(one.size, two.size)

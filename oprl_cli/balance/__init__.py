@@ -23,7 +23,7 @@ def make_scheme(cfg: SchemeConfig, info: EnvInfo, rng: np.random.Generator) -> R
         return FixedWeights(cfg.weights)
     if cfg.name == "dynamic":
         return DynamicRule(
-            RULES[cfg.rule].factory(cfg.delta, cfg.m), lambda obs, name: feature(obs, info, name), info.reward_dim
+            RULES[cfg.rule].factory, cfg.delta, cfg.m, lambda obs, name: feature(obs, info, name), info.reward_dim
         )
     if cfg.name == "oprl":
         from oprl_cli.balance.oprl import OPRL

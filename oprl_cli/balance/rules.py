@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -32,22 +33,36 @@ class DynamicRule(RewardScheme):
     """Weights given by a rule of named state features (eqs. (10)-(12) of Sec. VI).
 
     `feature(obs, name)` returns the named column of a batch of observations, so a rule reads
-    "battery" or "health" without knowing the observation layout.
+    "battery" or "health" without knowing the observation layout. The rule is `factory(delta, m)`:
+    kept apart so that a population evaluates all its members of one rule at once (`stacked_weights`).
     """
 
     def __init__(
         self,
-        rule: Callable[[Callable[[str], torch.Tensor]], torch.Tensor],
+        factory: Callable[[Any, Any], Rule],
+        delta: float,
+        m: float,
         feature: Callable[[torch.Tensor, str], torch.Tensor],
         reward_dim: int,
     ):
-        self.rule, self.feature, self.reward_dim = rule, feature, reward_dim
+        self.factory, self.delta, self.m = factory, delta, m
+        self.rule, self.feature, self.reward_dim = factory(delta, m), feature, reward_dim
 
     def weights(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.rule(lambda name: self.feature(obs, name))
 
 
-def eq10(delta: float, m: float = 1.0) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
+def stacked_weights(rules: Sequence[DynamicRule], obs: torch.Tensor) -> torch.Tensor:
+    """[G, B, reward_dim] weights of G rules of ONE factory, rule g on obs[g] ([G, B, ...]), in the
+    operations of one: every rule below is elementwise, so [G, 1] columns of the rules' (delta, m)
+    broadcast against the [G, B] features and give what each rule gives alone."""
+    delta = torch.tensor([r.delta for r in rules], dtype=torch.float32)[:, None]
+    m = torch.tensor([r.m for r in rules], dtype=torch.float32)[:, None]
+    first = rules[0]
+    return first.factory(delta, m)(lambda name: first.feature(obs, name))
+
+
+def eq10(delta: Any, m: Any = 1.0) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
     """Eq. (10): w_d = 1, w_c = -1 if battery >= delta, else w_d = -1, w_c = 1.
 
     The battery is the one at which the action is taken (w is a function of (s, a)).
@@ -61,7 +76,7 @@ def eq10(delta: float, m: float = 1.0) -> Callable[[Callable[[str], torch.Tensor
     return rule
 
 
-def eq11(delta: float, m: float = 1.0) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
+def eq11(delta: Any, m: Any = 1.0) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
     """Eq. (11) (Doom): w_km = w_cc = -w_cm = 1 if health > delta, else -1."""
 
     def rule(feature: Callable[[str], torch.Tensor]) -> torch.Tensor:
@@ -71,7 +86,7 @@ def eq11(delta: float, m: float = 1.0) -> Callable[[Callable[[str], torch.Tensor
     return rule
 
 
-def eq12(delta: float, m: float = 1.0) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
+def eq12(delta: Any, m: Any = 1.0) -> Callable[[Callable[[str], torch.Tensor]], torch.Tensor]:
     """Eq. (12) (Doom): if health h > delta: w_km = M, w_cc = 2 / (c + 1), w_cm = -1;
     else w_km = -M, w_cc = -1, w_cm = 10 / (h + 1), with c the ammo."""
 

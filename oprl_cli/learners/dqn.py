@@ -19,6 +19,7 @@ from gymnasium import spaces
 from torch.nn import functional as F
 
 from oprl_cli.balance.base import RewardScheme
+from oprl_cli.balance.rules import DynamicRule, stacked_weights
 from oprl_cli.buffers import ReplayBuffer, ReplaySamples
 from oprl_cli.config import DQNConfig
 from oprl_cli.env_info import EnvInfo
@@ -72,7 +73,7 @@ class DQN:
         assert isinstance(info.observation_space, spaces.Box)  # BatchedQ refused other observations
         self.replay = ReplayBuffer(first.buffer_size, info.observation_space.shape, info.reward_dim, self.members)
         self.n_updates = np.zeros(self.members, dtype=np.int64)
-        self._constant: tuple[torch.Tensor, torch.Tensor] | None = None  # see _scalarize
+        self._constant: tuple[np.ndarray, torch.Tensor] | None = None  # see _scalarize
         self._weight_nets = StackedWeightNets()
 
     def epsilon(self, m: int, env_steps: int) -> float:
@@ -154,10 +155,11 @@ class DQN:
         """[P, batch] balanced rewards r_w = sum_i w_i(s, a) r_i (eq. (4)), each member's batch through its
         own scheme, computed on every row (a zero reward vector gives 0 whatever w is): members with
         constant weights (main-only, fixed) in one product, OP-RL members' weight nets stacked
-        (learners/batched.py), any other scheme (the dynamic rules) member by member."""
+        (learners/batched.py), the dynamic rules stacked per rule (balance/rules.py), any other scheme
+        member by member."""
         if self._constant is None:
             weights = [s.constant_weights() for s in schemes]
-            mask = torch.tensor([w is not None for w in weights])
+            mask = np.array([w is not None for w in weights])
             stacked = torch.stack([w if w is not None else torch.zeros(batch.rewards.shape[2]) for w in weights])
             self._constant = (mask, stacked[:, None, :])
         mask, constant = self._constant
@@ -168,9 +170,17 @@ class DQN:
             rows = torch.tensor(list(nets))
             w = self._weight_nets(list(nets.values()), batch.obs[rows], batch.actions[rows])
             out[rows] = (w * batch.rewards[rows]).sum(-1)
+        by_rule: dict[Any, dict[int, DynamicRule]] = {}
+        for m in varying:
+            if isinstance(rule := schemes[m], DynamicRule):
+                by_rule.setdefault(rule.factory, {})[m] = rule
         with torch.no_grad():
+            for group in by_rule.values():
+                rows = torch.tensor(list(group))
+                w = stacked_weights(list(group.values()), batch.obs[rows])
+                out[rows] = (w * batch.rewards[rows]).sum(-1)
             for m in varying:
-                if m not in nets:
+                if m not in nets and not isinstance(schemes[m], DynamicRule):
                     out[m] = (schemes[m].weights(batch.obs[m], batch.actions[m]) * batch.rewards[m]).sum(-1)
         return out
 
