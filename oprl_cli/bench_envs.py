@@ -68,7 +68,7 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
     while True:
         actions = learner.act([obs], [steps])[0]
         step = venv.step(actions)
-        learner.observe(0, obs, actions, step)
+        learner.observe({0: (obs, actions, step)})
         obs = step.obs
         before, steps = steps, steps + cfg.n_envs
         if learner.updates_due(0, before, steps) and (cfg.learner != "dqn" or steps >= 5_000):
@@ -83,7 +83,7 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
             while not learner.updates_due(0, 0, 0):
                 actions = learner.act([obs], [steps])[0]
                 step = venv.step(actions)
-                learner.observe(0, obs, actions, step)
+                learner.observe({0: (obs, actions, step)})
                 obs = step.obs
     venv.close()
     if cfg.learner == "a2c":

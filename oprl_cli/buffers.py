@@ -57,21 +57,22 @@ class ReplayBuffer:
             return cols.reshape(self.members, self.capacity, *self.obs_shape)
         return cols if name == "rewards" else cols[..., 0]
 
-    def add(self, member: int, obs, actions, rewards, next_obs, terminated, ticks) -> None:
-        """Add one transition per env (leading axis = envs) to `member`'s buffer."""
-        n, start = len(actions), int(self.pos[member])
-        # a slice where the rows do not wrap (~5x cheaper than fancy indexing: a population writes one
-        # row per member and step), the wrapped index list otherwise
-        rows = slice(start, start + n) if start + n <= self.capacity else (start + np.arange(n)) % self.capacity
-        block, c = self.data[member], self.columns
-        block[rows, c["obs"]] = np.reshape(obs, (n, -1))
-        block[rows, c["next_obs"]] = np.reshape(next_obs, (n, -1))
-        block[rows, c["actions"]] = np.reshape(actions, (n, 1))
-        block[rows, c["rewards"]] = rewards
-        block[rows, c["terminated"]] = np.reshape(terminated, (n, 1))
-        block[rows, c["ticks"]] = np.reshape(ticks, (n, 1))
-        self.pos[member] = (start + n) % self.capacity
-        self.size[member] = min(self.size[member] + n, self.capacity)
+    def add(self, members: np.ndarray, obs, actions, rewards, next_obs, terminated, ticks) -> None:
+        """Add n transitions to each of `members` [k]: every field [k, n, ...] (row i: member members[i]'s
+        envs), written as one block of rows (a population adds one row per member and step)."""
+        k, n = np.shape(actions)
+        block = np.empty((k, n, self.data.shape[2]), dtype=np.float32)
+        c = self.columns
+        block[..., c["obs"]] = np.reshape(obs, (k, n, -1))
+        block[..., c["next_obs"]] = np.reshape(next_obs, (k, n, -1))
+        block[..., c["rewards"]] = rewards
+        block[..., c["actions"].start] = actions
+        block[..., c["terminated"].start] = terminated
+        block[..., c["ticks"].start] = ticks
+        rows = (self.pos[members][:, None] + np.arange(n)) % self.capacity
+        self.data[np.asarray(members)[:, None], rows] = block
+        self.pos[members] = (rows[:, -1] + 1) % self.capacity
+        self.size[members] = np.minimum(self.size[members] + n, self.capacity)
 
     def indices(self, member: int, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         """`member`'s batch indices, drawn from its own RNG (the same draws as a single run's)."""

@@ -31,8 +31,9 @@ from oprl_cli.learners.a2c import A2C
 from oprl_cli.learners.base import Learner, SingleMember, first_bad_parameter
 from oprl_cli.learners.dqn import DQN, DQNMember
 from oprl_cli.learners.networks import QNetwork
+from oprl_cli.population_envs import PopulationEnvs
 from oprl_cli.registry import make_env
-from oprl_cli.vec_env import make_vec_env
+from oprl_cli.vec_env import StepBatch
 
 LogFn = Callable[[dict[str, float], int], None]
 ProgressFn = Callable[[dict[str, Any]], None]
@@ -252,12 +253,19 @@ class _Member:
     """THE trainer state of one member (everything but its learner slice): set up, saved and restored here
     only. `snapshot` is what a checkpoint holds, `restore` continues from one."""
 
-    def __init__(self, index: int, spec: MemberSpec, info: EnvInfo, scheme: RewardScheme, torch_rng: torch.Tensor):
+    def __init__(
+        self,
+        index: int,
+        spec: MemberSpec,
+        info: EnvInfo,
+        scheme: RewardScheme,
+        torch_rng: torch.Tensor,
+        envs: PopulationEnvs,
+    ):
         self.index, self.spec, self.cfg, self.scheme = index, spec, spec.cfg, scheme
         self.log: LogFn = spec.log or (lambda metrics, step: None)
-        self.torch_rng = torch_rng
-        self.venv = make_vec_env(self.cfg)
-        self.obs, _ = self.venv.reset(seed=self.cfg.seed)
+        self.torch_rng, self.envs = torch_rng, envs
+        self.obs = envs.reset(index, self.cfg.seed)
         self.empty_obs = obs_util.index(self.obs, slice(0, 0))
         self.running = [_Episode(info.reward_dim) for _ in range(self.cfg.n_envs)]
         self.recent_main: deque[float] = deque(maxlen=20)
@@ -282,7 +290,7 @@ class _Member:
             "learner": learner.member_state(self.index),
             "scheme": self.scheme.state_dict(),
             "torch_rng": torch.get_rng_state() if solo else self.torch_rng,
-            "envs": self.venv.snapshot(),
+            "envs": self.envs.snapshot(self.index),
             "obs": self.obs,
             "running": self.running,
         }
@@ -297,11 +305,11 @@ class _Member:
         self.last_log_steps = state["last_log_steps"]
         self.recent_main.extend(state["recent_main"])
         self.window = state["window"]
-        if state["envs"] is not None and self.venv.restore(state["envs"]):
+        if state["envs"] is not None and self.envs.restore(self.index, state["envs"]):
             self.obs, self.running = state["obs"], state["running"]
         else:
             fresh = int(np.random.SeedSequence([self.cfg.seed, self.env_steps]).generate_state(1)[0] % 2**31)
-            self.obs, _ = self.venv.reset(seed=fresh)
+            self.obs = self.envs.reset(self.index, fresh)
             learner.restart_episodes(self.index)
 
     def check_parameters(self, learner: Learner) -> None:
@@ -359,9 +367,10 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
     solo = len(specs) == 1
     names = info.objective_names
     members: list[_Member] = []
+    envs = PopulationEnvs([s.cfg for s in specs])
     try:
         for i, spec in enumerate(specs):
-            members.append(_Member(i, spec, info, schemes[i], rngs[i]))
+            members.append(_Member(i, spec, info, schemes[i], rngs[i], envs))
             if spec.resume is not None:
                 members[i].restore(spec.resume, learner, solo)
         start = time.perf_counter()
@@ -374,8 +383,23 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
                     [mem.obs for mem in members], [m.env_steps if m.active else None for m in members]
                 )
                 clock.lap("act")
+                steps = envs.step(actions, [mem.index for mem in live])
+                clock.lap("env")
+                stepped: dict[int, tuple[Any, np.ndarray, StepBatch]] = {}
                 for mem in live:
-                    _fail_alone(mem, _step_member, mem, learner, actions[mem.index], names, clock, solo)
+                    step = steps[mem.index]
+                    if isinstance(step, BaseException):
+                        mem.error = step  # its envs failed: this member's run fails alone
+                    else:
+                        stepped[mem.index] = (mem.obs, actions[mem.index], step)
+                try:
+                    learner.observe(stepped)
+                except Exception as exc:  # noqa: BLE001 -- a batched write fails every member in it
+                    for m in stepped:
+                        members[m].error = exc
+                    stepped = {}
+                for m, (_, acted, step) in stepped.items():
+                    _fail_alone(members[m], _step_member, members[m], step, learner, acted, names, clock, solo)
                 # 4. learn: the learner's own schedule, on batches scalarised with each member's current weights
                 # (a batch drawn while the scheme holds the policy back is dropped: A2C's rollout restarts)
                 for round_ in range(max((mem.due for mem in live), default=0)):
@@ -410,8 +434,7 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
                         _fail_alone(mem, _save, mem, ckpt, learner, solo)
                 clock.lap("log")
     finally:
-        for mem in members:
-            mem.venv.close()
+        envs.close()
     wall = time.perf_counter() - start
     out: list[TrainResult | BaseException] = []
     for mem in members:
@@ -434,12 +457,16 @@ def _fail_alone(mem: _Member, work: Callable[..., None], *args: Any) -> None:
 
 
 def _step_member(
-    mem: _Member, learner: Learner, actions: np.ndarray, names: tuple[str, ...], clock: _Clock, solo: bool
+    mem: _Member,
+    step: StepBatch,
+    learner: Learner,
+    actions: np.ndarray,
+    names: tuple[str, ...],
+    clock: _Clock,
+    solo: bool,
 ) -> None:
+    """Member `mem`'s share of the iteration after its envs stepped and the learner stored the step."""
     cfg, scheme = mem.cfg, mem.scheme
-    step = mem.venv.step(actions)
-    clock.lap("env")
-    learner.observe(mem.index, mem.obs, actions, step)
     for i, ep in enumerate(mem.running):
         ep.add(mem.obs, i, int(actions[i]), step.rewards[i])
     mem.obs = step.obs
@@ -489,7 +516,7 @@ def _report(mem: _Member, learner: Learner, names: tuple[str, ...], clock: _Cloc
         metrics = {k: float(np.mean(v)) for k, v in mem.window.items()}
         metrics.update(learner.log_extras(mem.index, mem.env_steps))
         metrics["perf/sps"] = (mem.env_steps - mem.last_log_steps) / max(now - mem.last_log_time, 1e-9)
-        metrics["perf/env_workers"] = float(mem.venv.live_workers())
+        metrics["perf/env_workers"] = float(mem.envs.live_workers(mem.index))
         metrics.update(clock.shares())
         mem.log(metrics, mem.env_steps)
         mem.window = {}

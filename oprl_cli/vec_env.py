@@ -20,19 +20,15 @@ import numpy as np
 from oprl_cli import obs as obs_util
 
 
-def step_ticks(infos: list[dict[str, Any]]) -> np.ndarray:
-    """The time steps each env's last action took (`info["ticks"]`; 1 where the env does not say)."""
-    return np.array([info.get("ticks", 1) for info in infos], dtype=np.float32)
-
-
-def _step_and_reset(env: gym.Env, action: Any) -> tuple[Any, Any, Any, bool, bool, dict[str, Any], Any]:
-    """One env's step with the same-step autoreset: (obs, final obs, reward, terminated, truncated, info,
-    reset info or None); obs is the new episode's first where the step ended one."""
+def _step_and_reset(env: gym.Env, action: Any) -> tuple[Any, Any, Any, bool, bool, int]:
+    """One env's step with the same-step autoreset: (obs, final obs, reward, terminated, truncated, ticks);
+    obs is the new episode's first where the step ended one, ticks the time steps the action took
+    (`info["ticks"]`; 1 where the env does not say)."""
     o, r, term, trunc, info = env.step(action)
-    final, reset_info = o, None
+    final = o
     if term or trunc:
-        o, reset_info = env.reset()
-    return o, final, r, term, trunc, info, reset_info
+        o, _ = env.reset()
+    return o, final, r, term, trunc, info.get("ticks", 1)
 
 
 def _batch_of_one(obs: obs_util.Obs) -> obs_util.Obs:
@@ -50,10 +46,8 @@ class StepBatch(NamedTuple):
     final_obs: obs_util.Obs
     """The true next observation of every env (the terminal one where an episode ended); from a worker
     process, (the envs that ended, their rows) only."""
-    infos: list[dict[str, Any]]
-    """Each env's info of this step (of the last step where an episode ended)."""
-    reset_infos: list[dict[str, Any] | None]
-    """The reset info where an episode ended, else None."""
+    ticks: np.ndarray
+    """[n_envs] float32: the time steps each env's action took (learners discount s' by gamma^ticks)."""
 
 
 class SyncVecEnv:
@@ -75,29 +69,27 @@ class SyncVecEnv:
         if self.num_envs == 1:
             return self._step_one(actions[0])
         steps = [_step_and_reset(env, action) for env, action in zip(self.envs, actions, strict=True)]
-        obs, final, rewards, terms, truncs, infos, resets = (list(field) for field in zip(*steps, strict=True))
+        obs, final, rewards, terms, truncs, ticks = (list(field) for field in zip(*steps, strict=True))
         return StepBatch(
             obs_util.stack(obs),
             np.asarray(rewards, dtype=np.float32),
             np.asarray(terms, dtype=bool),
             np.asarray(truncs, dtype=bool),
             obs_util.stack(final),
-            infos,
-            resets,
+            np.asarray(ticks, dtype=np.float32),
         )
 
     def _step_one(self, action: Any) -> StepBatch:
         """`step` of a single env, the same batch without the lists and stacks (a population steps one
         env per member: the general path's wrapping cost ~2x the delivery env's own step)."""
-        o, final, r, term, trunc, info, reset_info = _step_and_reset(self.envs[0], action)
+        o, final, r, term, trunc, ticks = _step_and_reset(self.envs[0], action)
         return StepBatch(
             _batch_of_one(o),
             np.array(r, dtype=np.float32)[None],
             np.array([term], dtype=bool),
             np.array([trunc], dtype=bool),
             _batch_of_one(final),
-            [info],
-            [reset_info],
+            np.array([ticks], dtype=np.float32),
         )
 
     def snapshot(self) -> bytes | None:
@@ -211,8 +203,7 @@ class ProcVecEnv:
             np.concatenate([p.terminated for p in parts]),
             np.concatenate([p.truncated for p in parts]),
             final,
-            [i for p in parts for i in p.infos],
-            [i for p in parts for i in p.reset_infos],
+            np.concatenate([p.ticks for p in parts]),
         )
 
     def snapshot(self) -> None:

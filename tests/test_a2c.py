@@ -44,8 +44,7 @@ def test_truncation_bootstraps_from_the_true_final_observation():
         np.array([False, True]),
         np.array([True, False]),
         final,
-        [{}, {}],
-        [None, None],
+        np.ones(2, np.float32),
     )
     learner.observe(obs, np.zeros(2, np.int64), step)
     with torch.no_grad():

@@ -147,3 +147,38 @@ def test_dp_optimum_of_the_paper_game():
     env = ChargingDeliveryEnv()
     assert env.solve_optimal()[0] == 12
     assert env.solve_optimal(allow_charging=False)[0] == 4
+
+
+@pytest.mark.parametrize("settings", [{}, {"size": 3, "station": (0, 2), "packages": ((2, 2), (1, 0)), "capacity": 4,
+                                       "charge_amount": 3, "charge_ticks": 2, "max_ticks": 30}])  # fmt: skip
+def test_the_array_game_steps_as_the_game_through_many_episodes(settings):
+    """envs/delivery_batch.py (a population's envs) against ChargingDeliveryEnv with the same-step
+    autoreset, copy by copy, step by step: observations (the next and the true final), rewards, ends and
+    ticks, and the states a checkpoint reads back."""
+    from envs.delivery_batch import DeliveryBatch
+
+    copies, rng = 6, np.random.default_rng(0)
+    games = [ChargingDeliveryEnv(**settings) for _ in range(copies)]
+    batch = DeliveryBatch(games[0], copies)
+    obs = np.stack([g.reset()[0] for g in games])
+    assert np.array_equal(batch.observe(), obs)
+    episodes = 0
+    for _ in range(1500):
+        actions = rng.integers(0, 4, size=copies)
+        step = batch.step(actions)
+        for c, game in enumerate(games):
+            o, r, term, trunc, info = game.step(int(actions[c]))
+            assert np.array_equal(step.final_obs[c], o) and np.array_equal(step.rewards[c], r)
+            assert (step.terminated[c], step.truncated[c], step.ticks[c]) == (term, trunc, info["ticks"])
+            if term or trunc:
+                o, _ = game.reset()
+                episodes += 1
+            assert np.array_equal(step.obs[c], o)
+        assert batch.states(range(copies)) == [g._state for g in games]
+    assert episodes > 50 and step.obs.dtype == np.float32 and step.rewards.dtype == np.float32
+    # a checkpoint's states, written back into a fresh batch, continue the same episodes
+    other = DeliveryBatch(games[0], copies)
+    other.set_states(range(copies), batch.states(range(copies)))
+    actions = rng.integers(0, 4, size=copies)
+    for a, b in zip(batch.step(actions), other.step(actions), strict=True):
+        assert np.array_equal(a, b)

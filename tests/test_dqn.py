@@ -16,7 +16,9 @@ def test_td_target_bootstraps_on_truncation_but_not_termination():
     obs = np.array([[0.0, 30, 8, 0], [0.0, 30, 8, 0]], np.float32)
     next_obs = np.array([[1.0, 29, 8, 0], [1.0, 29, 8, 0]], np.float32)
     rewards, ones = np.array([[1.0, 0.0], [1.0, 0.0]], np.float32), np.ones(2, np.float32)
-    dqn.replay.add(0, obs, np.array([3, 3]), rewards, next_obs, np.array([0.0, 1.0]), ones)
+    dqn.replay.add(
+        np.array([0]), obs[None], np.array([[3, 3]]), rewards[None], next_obs[None], np.array([[0.0, 1.0]]), ones[None]
+    )
     with torch.no_grad():
         next_max = dqn.target(torch.from_numpy(next_obs)[None]).max(-1).values[0]
         q = dqn.q(torch.from_numpy(obs)[None])[0, :, 3]
@@ -40,7 +42,15 @@ def test_a_step_that_took_six_ticks_discounts_the_next_state_by_gamma_to_the_six
         next_max = dqn.target(torch.from_numpy(next_obs)[None]).max(-1).values.item()
         q = dqn.q(torch.from_numpy(obs)[None])[0, 0, 3].item()
     for row, ticks in enumerate((1.0, 6.0)):
-        dqn.replay.add(0, obs, np.array([3]), np.array([[0.0, 1.0]]), next_obs, np.zeros(1), np.array([ticks]))
+        dqn.replay.add(
+            np.array([0]),
+            obs[None],
+            np.array([[3]]),
+            np.array([[[0.0, 1.0]]]),
+            next_obs[None],
+            np.zeros((1, 1)),
+            np.array([[ticks]]),
+        )
         expected = torch.nn.functional.smooth_l1_loss(torch.tensor([q]), torch.tensor([0.5**ticks * next_max]))
         loss = dqn.update({0: np.array([row])}, [scheme])[0]["train/loss"]
         assert loss == pytest.approx(expected.item(), abs=1e-6)

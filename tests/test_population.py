@@ -5,7 +5,9 @@ import pytest
 import torch
 from conftest import tiny
 
+from oprl_cli.registry import make_env
 from oprl_cli.trainer import MemberSpec, population_key, train, train_population
+from oprl_cli.vec_env import StepBatch
 
 OPRL_SMALL = {"scheme.oprl.capacity": 20, "scheme.oprl.retain": 10, "scheme.oprl.weight_updates": 20}
 
@@ -136,19 +138,73 @@ def test_the_one_env_fast_paths_give_the_general_paths_batches_and_rows():
     general.reset(0)
     for a in np.random.default_rng(0).integers(0, 4, size=(400, 1)):
         step, other = fast.step(a), general.step(a)
-        for field in ("obs", "rewards", "terminated", "truncated", "final_obs"):
+        for field in ("obs", "rewards", "terminated", "truncated", "final_obs", "ticks"):
             x, y = getattr(step, field), getattr(other, field)
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), field
-        assert step.infos == other.infos and step.reset_infos == other.reset_infos
         episodes += int(step.terminated[0] or step.truncated[0])
-        transitions.append((obs, a, step.rewards, step.final_obs, step.terminated, np.ones(1, np.float32)))
+        transitions.append((obs, a, step.rewards, step.final_obs, step.terminated, step.ticks))
         obs = step.obs
     assert episodes > 3  # autoresets crossed
     # the replay: one row per write (the fast path) against two rows per write (the general path)
     one, two = ReplayBuffer(50, (4,), 2, 2), ReplayBuffer(50, (4,), 2, 2)
     for t in transitions:
-        one.add(1, *t)
+        one.add(np.array([1]), *(x[None] for x in t))
     for first, second in zip(transitions[::2], transitions[1::2], strict=True):
-        two.add(1, *(np.concatenate([x, y]) for x, y in zip(first, second, strict=True)))
+        two.add(np.array([1]), *(np.concatenate([x, y])[None] for x, y in zip(first, second, strict=True)))
     assert np.array_equal(one.data, two.data) and np.array_equal(one.pos, two.pos)
     assert np.array_equal(one.size, two.size)
+
+
+def test_member_adam_is_torch_adam_member_by_member():
+    """The fused per-member Adam: each member's rows move as `torch.optim.Adam` moves that member alone,
+    with its own learning rate and step count; a member outside `active` does not move at all."""
+    from oprl_cli.learners.batched import MemberAdam
+
+    gen = torch.Generator().manual_seed(0)
+    start, lrs = torch.randn(3, 7, generator=gen), torch.tensor([1e-2, 1e-3, 1e-2])
+    flat = torch.nn.Parameter(start.clone())
+    flat.grad = torch.zeros_like(flat)
+    ours = MemberAdam([flat], lrs)
+    alone = [torch.nn.Parameter(start[m].clone()) for m in range(3)]
+    theirs = [torch.optim.Adam([p], lr=float(lrs[m])) for m, p in enumerate(alone)]
+    for t in range(6):
+        grads = torch.randn(3, 7, generator=gen)
+        active = torch.tensor([True, t % 2 == 0, t < 3])
+        flat.grad.copy_(grads)
+        ours.step(active)
+        for m in range(3):
+            if active[m]:
+                alone[m].grad = grads[m].clone()
+                theirs[m].step()
+    for m in range(3):
+        torch.testing.assert_close(flat.detach()[m], alone[m].detach(), rtol=1e-6, atol=1e-7)
+        assert ours.member_state(m)["step"] == theirs[m].state[alone[m]]["step"].item()
+
+
+def test_a_population_steps_its_delivery_envs_as_one_array_game_and_checkpoints_them_as_envs():
+    """Delivery members share one DeliveryBatch; a member's snapshot is the pickled envs a SyncVecEnv
+    snapshot holds, so a run checkpointed either way resumes either way."""
+    from oprl_cli.population_envs import PopulationEnvs
+    from oprl_cli.vec_env import SyncVecEnv
+
+    cfgs = [tiny(seed=s) for s in range(3)]
+    envs = PopulationEnvs(cfgs)
+    assert len(envs.shared) == 1 and not envs.own
+    alone = SyncVecEnv([lambda: make_env(cfgs[1])])
+    assert np.array_equal(envs.reset(1, 0), alone.reset(seed=0)[0])
+    for m in (0, 2):
+        envs.reset(m, 0)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        actions = [rng.integers(0, 4, size=1) for _ in range(3)]
+        mine, theirs = envs.step(actions, [0, 1, 2])[1], alone.step(actions[1])
+        assert isinstance(mine, StepBatch)
+        for a, b in zip(mine, theirs, strict=True):
+            assert np.array_equal(a, b)
+    restored = SyncVecEnv([lambda: make_env(cfgs[1])])
+    assert restored.restore(envs.snapshot(1))
+    again = PopulationEnvs(cfgs)
+    assert again.restore(1, alone.snapshot())
+    actions = [np.array([2])] * 3
+    for a, b, c in zip(restored.step(actions[1]), again.step(actions, [1])[1], alone.step(actions[1]), strict=True):
+        assert np.array_equal(a, b) and np.array_equal(b, c)

@@ -22,7 +22,7 @@ from oprl_cli.balance.base import RewardScheme
 from oprl_cli.config import A2CConfig
 from oprl_cli.env_info import EnvInfo
 from oprl_cli.learners.networks import obs_encoder
-from oprl_cli.vec_env import StepBatch, step_ticks
+from oprl_cli.vec_env import StepBatch
 
 State = tuple[torch.Tensor, torch.Tensor]
 
@@ -205,7 +205,7 @@ class A2C:
                 _, value, _ = self.net.step(final, state, torch.zeros(len(cut)))
             truncation_values[cut] = value.numpy()
         dones = (step.terminated | step.truncated).astype(np.float32)
-        ticks = step_ticks(step.infos) if self.discount_ticks else np.ones(self.n_envs, np.float32)
+        ticks = step.ticks if self.discount_ticks else np.ones(self.n_envs, np.float32)
         self.storage.add(obs, actions, step.rewards, self.starts, dones, truncation_values, ticks)
         self.starts = dones
         self.last_obs = step.obs

@@ -8,7 +8,7 @@ arithmetic, not dispatch, so P stays 1). A new learner is one file implementing 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -24,7 +24,9 @@ class Learner(Protocol):
         """Each member's actions for its envs; exploring at `env_steps[m]`, greedy where it is None."""
         ...
 
-    def observe(self, m: int, obs: Any, actions: np.ndarray, step: Any) -> None: ...
+    def observe(self, steps: Mapping[int, tuple[Any, np.ndarray, Any]]) -> None:
+        """Store each member's (obs, actions, StepBatch) of this iteration: every member whose envs stepped."""
+        ...
 
     def updates_due(self, m: int, steps_before: int, steps_after: int) -> int: ...
 
@@ -92,8 +94,9 @@ class SingleMember:
     def act(self, obs: Sequence[Any], env_steps: Sequence[int | None]) -> list[np.ndarray]:
         return [self.learner.act(obs[0], env_steps[0])]
 
-    def observe(self, m: int, obs: Any, actions: np.ndarray, step: Any) -> None:
-        self.learner.observe(obs, actions, step)
+    def observe(self, steps: Mapping[int, tuple[Any, np.ndarray, Any]]) -> None:
+        for obs, actions, step in steps.values():
+            self.learner.observe(obs, actions, step)
 
     def updates_due(self, m: int, steps_before: int, steps_after: int) -> int:
         return self.learner.updates_due(steps_before, steps_after)

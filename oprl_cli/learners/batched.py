@@ -15,7 +15,6 @@ import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, TypeGuard, cast
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -172,16 +171,14 @@ def clip_member_grads(params: Sequence[torch.Tensor], max_norm: torch.Tensor) ->
         g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
 
 
-def _sqrt(t: torch.Tensor) -> torch.Tensor:
-    """sqrt of a contiguous float tensor by numpy: correctly rounded, and at a steady ~0.5 ns per element,
-    where torch 2.13's CPU sqrt takes a slow path on exact zeros (measured on 21 x 5,754 Adam second
-    moments, half of them zero, as dead ReLU units leave them: 2.07 ms against numpy's 0.06 ms)."""
-    return torch.from_numpy(np.sqrt(t.numpy()))
-
-
 class MemberAdam:
     """Adam (Kingma & Ba; torch's defaults betas (0.9, 0.999), eps 1e-8) over stacked [P, ...] parameters,
-    with a step count and a learning rate per member; members outside `active` are left as they are."""
+    with a step count and a learning rate per member; members outside `active` are left as they are.
+
+    The step is torch's own fused CPU Adam kernel (what `torch.optim.Adam(fused=True)` calls) on each
+    active member's rows, one call per learning rate: 0.17 ms for 45 members of the delivery Q-network,
+    where the same update as ten whole-tensor operations took 2.2 ms (measured, one thread).
+    tests/test_population.py checks it against `torch.optim.Adam` member by member."""
 
     def __init__(
         self,
@@ -191,28 +188,47 @@ class MemberAdam:
         eps: float = 1e-8,
     ):
         self.params = list(params)
-        self.lr = lr.reshape(-1, 1).float()  # [P, 1]: parameters are [P, n] (BatchedQ.flat)
+        self.lr = lr.reshape(-1).float()
+        self._lr_of = self.lr.tolist()
         self.b1, self.b2, self.eps = betas[0], betas[1], eps
         self.steps = torch.zeros(len(self.lr), 1)
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        members = range(len(self.lr))
+        # each member's rows, once: the kernel updates these views in place
+        self._rows = [[(p[m], m1[m], v[m]) for p, m1, v in zip(self.params, self.exp_avg, self.exp_avg_sq, strict=True)]
+                      for m in members]  # fmt: skip
+        self._step_of = [self.steps[m, 0] for m in members]
+        self._grad_key: tuple[int, ...] | None = None
+        self._grad_row_cache: list[list[torch.Tensor]] = []
 
     @torch.no_grad()
     def step(self, active: torch.Tensor) -> None:
-        a = active.reshape(-1, 1).float()
-        self.steps += a
-        steps = self.steps.clamp(min=1.0)
-        c1 = 1.0 - (1.0 - self.b1) * a  # b1 where active, 1 where not (and the grads there are 0)
-        c2 = 1.0 - (1.0 - self.b2) * a
-        step_size = self.lr * a / (1.0 - self.b1**steps)
-        root_bias2 = (1.0 - self.b2**steps).sqrt()
-        for p, m, v in zip(self.params, self.exp_avg, self.exp_avg_sq, strict=True):
-            g = p.grad
-            assert g is not None  # step() follows the backward pass
-            m.mul_(c1).add_(g, alpha=1.0 - self.b1)
-            v.mul_(c2).addcmul_(g, g, value=1.0 - self.b2)
-            denom = _sqrt(v).div_(root_bias2).add_(self.eps)
-            p.sub_(torch.mul(step_size, m).div_(denom))
+        by_lr: dict[float, list[int]] = {}
+        for m in active.nonzero().flatten().tolist():
+            by_lr.setdefault(self._lr_of[m], []).append(m)
+        grad_rows = self._grad_rows()
+        for lr, members in by_lr.items():
+            torch._foreach_add_([self._step_of[m] for m in members], 1.0)
+            rows = [row for m in members for row in self._rows[m]]
+            grads = [g for m in members for g in grad_rows[m]]
+            torch._fused_adam_(
+                [r[0] for r in rows], grads, [r[1] for r in rows], [r[2] for r in rows], [],
+                [self._step_of[m] for m in members for _ in self.params],
+                amsgrad=False, lr=lr, beta1=self.b1, beta2=self.b2, weight_decay=0.0, eps=self.eps, maximize=False,
+            )  # fmt: skip
+
+    def _grad_rows(self) -> list[list[torch.Tensor]]:
+        """Each member's rows of the gradients (made again only when a parameter's `.grad` is a new tensor:
+        BatchedQ keeps one buffer)."""
+        grads = [p.grad for p in self.params]
+        if any(g is None for g in grads):
+            raise RuntimeError("MemberAdam.step before a backward pass: a parameter has no gradient")
+        key = tuple(id(g) for g in grads)
+        if self._grad_key != key:
+            self._grad_key = key
+            self._grad_row_cache = [[g[m] for g in grads if g is not None] for m in range(len(self._lr_of))]
+        return self._grad_row_cache
 
     def zero_grad(self) -> None:
         for p in self.params:
@@ -221,7 +237,7 @@ class MemberAdam:
 
     def member_state(self, m: int) -> dict[str, Any]:
         return {
-            "step": float(self.steps[m]),
+            "step": float(self.steps[m, 0]),
             "exp_avg": [t[m].clone() for t in self.exp_avg],
             "exp_avg_sq": [t[m].clone() for t in self.exp_avg_sq],
         }

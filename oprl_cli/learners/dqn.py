@@ -9,7 +9,7 @@ what one member's does.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,7 +26,7 @@ from oprl_cli.env_info import EnvInfo
 from oprl_cli.learners.base import first_bad_parameter
 from oprl_cli.learners.batched import BatchedQ, MemberAdam, StackedWeightNets, clip_member_grads, stackable_weight_net
 from oprl_cli.learners.networks import QNetwork
-from oprl_cli.vec_env import StepBatch, step_ticks
+from oprl_cli.vec_env import StepBatch
 
 SHARED = ("buffer_size", "batch_size", "hidden")
 """DQN settings every member of one population must share (they shape the stacked arrays)."""
@@ -60,7 +60,7 @@ class DQN:
         self.cfgs = [mem.cfg for mem in members]
         self.total_steps = [mem.total_steps for mem in members]
         self.rngs = [mem.rng for mem in members]
-        self.discount_ticks = [mem.discount_ticks for mem in members]
+        self.discount_ticks = np.array([mem.discount_ticks for mem in members])
         self.members = len(members)
         assert isinstance(info.action_space, spaces.Discrete)  # registry.check_config refuses other actions
         self.n_actions = int(info.action_space.n)
@@ -85,20 +85,38 @@ class DQN:
         """Epsilon-greedy per member at its training step; greedy where `env_steps[m]` is None."""
         with torch.no_grad():
             greedy = self.q(torch.from_numpy(np.stack(obs))).argmax(-1).numpy()
-        out = []
+        out, n = [], greedy.shape[1]
         for m, steps in enumerate(env_steps):
             if steps is None:
                 out.append(greedy[m])
                 continue
-            rng = self.rngs[m]
-            explore = rng.random(greedy.shape[1]) < self.epsilon(m, steps)
-            out.append(np.where(explore, rng.integers(0, self.n_actions, size=greedy.shape[1]), greedy[m]))
+            rng, eps = self.rngs[m], self.epsilon(m, steps)
+            if n == 1:  # scalar draws: the same stream as arrays of one, ~5x cheaper (a population's case)
+                explore, action = rng.random() < eps, rng.integers(0, self.n_actions)
+                out.append(np.array([action if explore else greedy[m, 0]], dtype=np.int64))
+                continue
+            explore = rng.random(n) < eps
+            out.append(np.where(explore, rng.integers(0, self.n_actions, size=n), greedy[m]))
         return out
 
-    def observe(self, m: int, obs: np.ndarray, actions: np.ndarray, step: StepBatch) -> None:
-        """Store the vector step (a `StepBatch`) that followed `act`; s' is the TRUE next state."""
-        ticks = step_ticks(step.infos) if self.discount_ticks[m] else np.ones(len(actions), np.float32)
-        self.replay.add(m, obs, actions, step.rewards, step.final_obs, step.terminated, ticks)
+    def observe(self, steps: Mapping[int, tuple[np.ndarray, np.ndarray, StepBatch]]) -> None:
+        """Store each member's vector step (obs, actions, the `StepBatch` that followed `act`) in one
+        write; s' is the TRUE next state, and a member that does not discount ticks stores 1 tick."""
+        members = np.fromiter(steps, dtype=np.int64, count=len(steps))
+        if not len(members):
+            return
+        obs, actions, batches = zip(*steps.values(), strict=True)
+        ticks = np.stack([b.ticks for b in batches])
+        ticks[~self.discount_ticks[members]] = 1.0
+        self.replay.add(
+            members,
+            np.stack(obs),
+            np.stack(actions),
+            np.stack([b.rewards for b in batches]),
+            np.stack([b.final_obs for b in batches]),
+            np.stack([b.terminated for b in batches]),
+            ticks,
+        )
 
     def policy(self, m: int) -> Callable[[np.ndarray], int]:
         """Member m's greedy single-env policy (evaluation)."""
