@@ -118,7 +118,7 @@ def train(
         raise fail(str(exc)) from None
 
     from oprl_cli.runner import execute
-    from oprl_cli.trainer import Diverged, Interrupted
+    from oprl_cli.stops import Diverged, Interrupted
 
     command = shlex.join(["oprl", *sys.argv[1:]])
     with _train_progress(cfg.run_name, cfg.total_steps) as (progress, notify):

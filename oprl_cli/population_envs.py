@@ -46,7 +46,8 @@ class _Shared:
     def reset(self, m: int) -> np.ndarray:
         rows = np.asarray(self.rows[m])
         self.batch.reset(rows)
-        return self.batch.observe()[rows]
+        obs: np.ndarray = self.batch.observe()[rows]
+        return obs
 
     def snapshot(self, m: int) -> bytes:
         """Member m's copies as the pickled `ChargingDeliveryEnv`s a `SyncVecEnv` snapshot holds."""

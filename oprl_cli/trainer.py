@@ -7,19 +7,14 @@ dict -> the `log` callback (tracking). Learners and schemes never log.
 
 from __future__ import annotations
 
-import math
-import signal
-import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from types import FrameType
-from typing import Any, Protocol, cast
+from typing import Any, Protocol
 
 import numpy as np
-import pandas as pd
 import torch
 from gymnasium import spaces
 
@@ -27,12 +22,14 @@ from oprl_cli import obs as obs_util
 from oprl_cli.balance import RewardScheme, Trajectory, has_network, make_scheme
 from oprl_cli.config import RunConfig
 from oprl_cli.env_info import EnvInfo, env_info
+from oprl_cli.evaluation import EvalResult, evaluate
 from oprl_cli.learners.a2c import A2C
 from oprl_cli.learners.base import Learner, SingleMember, first_bad_parameter
 from oprl_cli.learners.dqn import DQN, DQNMember
 from oprl_cli.learners.networks import QNetwork
 from oprl_cli.population_envs import PopulationEnvs
 from oprl_cli.registry import make_env
+from oprl_cli.stops import Diverged, Interrupted, check_finite, stop_requests
 from oprl_cli.vec_env import StepBatch
 
 LogFn = Callable[[dict[str, float], int], None]
@@ -45,63 +42,6 @@ class Checkpointer(Protocol):
     def due(self, env_steps: int) -> bool: ...
 
     def save(self, state: dict[str, Any], env_steps: int) -> None: ...
-
-
-class Interrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM: the loop stopped at a consistent point after saving a checkpoint."""
-
-    def __init__(self, signame: str, env_steps: int, saved: bool):
-        super().__init__(f"{signame} at env step {env_steps}")
-        self.signame, self.env_steps, self.saved = signame, env_steps, saved
-        self.run_id: str | None = None  # filled in by the runner
-
-
-class Diverged(RuntimeError):
-    """A loss, a metric or a parameter became NaN or Inf: the run is aborted (its last good checkpoint kept)."""
-
-
-@contextmanager
-def _stop_requests() -> Iterator[dict[str, str]]:
-    """SIGINT / SIGTERM set a flag the loop checks once per iteration (so it stops where its state is
-    consistent); a second SIGINT (Ctrl-C twice) interrupts at once, a repeated SIGTERM (a sweep driver
-    forwarding the stop) is ignored. Only in the main thread (elsewhere: no handlers)."""
-    flag: dict[str, str] = {}
-    if threading.current_thread() is not threading.main_thread():
-        yield flag
-        return
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        if flag:
-            if signum == signal.SIGINT:
-                raise KeyboardInterrupt
-            return
-        flag["signal"] = signal.Signals(signum).name
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield flag
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-
-
-def _check_finite(values: dict[str, float], env_steps: int) -> None:
-    """Losses must stay finite (other metrics may be NaN by definition, e.g. an explained variance of
-    constant returns)."""
-    bad = {k: v for k, v in values.items() if "loss" in k and not math.isfinite(v)}
-    if bad:
-        named = ", ".join(f"{k} = {v}" for k, v in bad.items())
-        raise Diverged(f"non-finite {named} at env step {env_steps}")
-
-
-@dataclass
-class EvalResult:
-    metrics: dict[str, float]
-    """`eval/<objective>` means over episodes, plus `eval/ep_len` and `eval/balanced_return`."""
-    trace: pd.DataFrame
-    """One row per step: state at the decision, action, weight per objective, reward vector."""
-    frames: list[np.ndarray] | None = None
-    """With `record`: the RGB frame before each step of episode 0, and the last one."""
 
 
 @dataclass
@@ -189,13 +129,11 @@ class _Episode:
         self.rewards: list[np.ndarray] = []
         self.length = 0
 
-    def add(self, batch_obs: Any, i: int, action: int, reward: np.ndarray) -> None:
-        """Step of env `i` of the vector step whose observations are `batch_obs` (sliced only if rewarding)."""
-        self.length += 1
-        if reward.any():
-            self.obs.append(obs_util.index(batch_obs, i))
-            self.actions.append(action)
-            self.rewards.append(reward)
+    def add(self, obs: Any, action: int, reward: np.ndarray) -> None:
+        """A REWARDING step (the trainer counts every step in `length`)."""
+        self.obs.append(obs)
+        self.actions.append(action)
+        self.rewards.append(reward)
 
     def finish(self, empty_obs: Any) -> Trajectory:
         obs = obs_util.stack(self.obs) if self.obs else empty_obs
@@ -375,7 +313,7 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
                 members[i].restore(spec.resume, learner, solo)
         start = time.perf_counter()
         clock = _Clock()
-        with _stop_requests() as stop:
+        with stop_requests() as stop:
             while any(mem.active for mem in members):
                 # 1. act in every member's envs with its exploring policy
                 live = [mem for mem in members if mem.active]
@@ -385,21 +323,28 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
                 clock.lap("act")
                 steps = envs.step(actions, [mem.index for mem in live])
                 clock.lap("env")
-                stepped: dict[int, tuple[Any, np.ndarray, StepBatch]] = {}
+                stepped = []
                 for mem in live:
-                    step = steps[mem.index]
-                    if isinstance(step, BaseException):
+                    if isinstance(step := steps[mem.index], BaseException):
                         mem.error = step  # its envs failed: this member's run fails alone
                     else:
-                        stepped[mem.index] = (mem.obs, actions[mem.index], step)
-                try:
-                    learner.observe(stepped)
-                except Exception as exc:  # noqa: BLE001 -- a batched write fails every member in it
-                    for m in stepped:
-                        members[m].error = exc
-                    stepped = {}
-                for m, (_, acted, step) in stepped.items():
-                    _fail_alone(members[m], _step_member, members[m], step, learner, acted, names, clock, solo)
+                        stepped.append(mem)
+                if stepped:
+                    # every stepped member's (obs, actions, step) stacked [k, n_envs, ...]: one replay write
+                    obs = _stack([mem.obs for mem in stepped])
+                    acted = np.stack([actions[mem.index] for mem in stepped])
+                    batch = StepBatch(
+                        *(_stack(field) for field in zip(*(steps[m.index] for m in stepped), strict=True))
+                    )
+                    try:
+                        learner.observe([mem.index for mem in stepped], obs, acted, batch)
+                    except Exception as exc:  # noqa: BLE001 -- a batched write fails every member in it
+                        for mem in stepped:
+                            mem.error = exc
+                        stepped = []
+                    clock.lap("store")
+                    if stepped:
+                        _after_step(stepped, obs, acted, batch, learner, names, clock, solo)
                 # 4. learn: the learner's own schedule, on batches scalarised with each member's current weights
                 # (a batch drawn while the scheme holds the policy back is dropped: A2C's rollout restarts)
                 for round_ in range(max((mem.due for mem in live), default=0)):
@@ -456,28 +401,57 @@ def _fail_alone(mem: _Member, work: Callable[..., None], *args: Any) -> None:
         mem.error = exc
 
 
-def _step_member(
-    mem: _Member,
-    step: StepBatch,
-    learner: Learner,
+def _stack(items: Sequence[Any]) -> Any:
+    """Members' arrays (or dicts of arrays) stacked on a new leading axis; one member's as a view."""
+    if len(items) == 1:
+        return obs_util.tree_map(lambda value: np.asarray(value)[None], items[0])
+    return obs_util.stack(items)
+
+
+def _after_step(
+    mems: list[_Member],
+    obs: Any,
     actions: np.ndarray,
+    batch: StepBatch,
+    learner: Learner,
     names: tuple[str, ...],
     clock: _Clock,
     solo: bool,
 ) -> None:
-    """Member `mem`'s share of the iteration after its envs stepped and the learner stored the step."""
+    """The stepped members' share of the iteration after the learner stored their step (`batch` and
+    `obs`, `actions`: [k, n_envs, ...], row k member mems[k]): their running episodes keep the
+    REWARDING steps, finished episodes go to each scheme and tracking, OP-RL balances when due, and the
+    learner's updates due are counted. Rows are found for all members at once; an error ends its member only."""
+    for k, i in zip(*np.nonzero(batch.rewards.any(axis=-1)), strict=True):
+        mems[k].running[i].add(obs_util.index(obs, (k, i)), int(actions[k, i]), batch.rewards[k, i])
+    ends: dict[int, list[int]] = {}
+    for k, j in zip(*np.nonzero(batch.terminated | batch.truncated), strict=True):
+        ends.setdefault(int(k), []).append(int(j))
+    for k, mem in enumerate(mems):
+        _fail_alone(mem, _member_tail, mem, obs_util.index(batch.obs, k), ends.get(k, []), learner, names, clock, solo)
+    clock.lap("episodes")
+
+
+def _member_tail(
+    mem: _Member,
+    next_obs: Any,
+    ended: list[int],
+    learner: Learner,
+    names: tuple[str, ...],
+    clock: _Clock,
+    solo: bool,
+) -> None:
     cfg, scheme = mem.cfg, mem.scheme
-    for i, ep in enumerate(mem.running):
-        ep.add(mem.obs, i, int(actions[i]), step.rewards[i])
-    mem.obs = step.obs
-    clock.lap("store")
+    for ep in mem.running:
+        ep.length += 1
+    mem.obs = next_obs
     before = mem.env_steps
     mem.env_steps += cfg.n_envs
     if 0 < cfg.fail_at_step <= mem.env_steps:
         raise RuntimeError(f"fail_at_step={cfg.fail_at_step} reached (a deliberate test failure)")
 
     # 2. finished episodes go to the scheme (OP-RL's trajectory buffer) and to tracking
-    for j in np.flatnonzero(step.terminated | step.truncated):
+    for j in ended:
         traj = mem.running[j].finish(mem.empty_obs)
         scheme.observe_episode(traj)
         totals = traj.rewards.sum(axis=0)
@@ -487,16 +461,16 @@ def _step_member(
         ep_metrics["rollout/ep_len"] = float(traj.length)
         ep_metrics["rollout/balanced_return"] = _balanced_return(scheme, traj)
         mem.log(ep_metrics, mem.env_steps)
-    clock.lap("episodes")
 
     # 3. balance: OP-RL's WeightUpdate phase once its buffer holds M trajectories
     if scheme.ready():
+        clock.lap("episodes")
         with mem.own_torch_rng(solo):
             balancer = scheme.update()
-        _check_finite(balancer, mem.env_steps)
+        check_finite(balancer, mem.env_steps)
         mem.check_parameters(learner)
         mem.log(balancer, mem.env_steps)
-    clock.lap("balance")
+        clock.lap("balance")
     mem.due = learner.updates_due(mem.index, before, mem.env_steps)
 
 
@@ -505,7 +479,7 @@ def _save(mem: _Member, ckpt: Checkpointer, learner: Learner, solo: bool) -> Non
 
 
 def _record(mem: _Member, metrics: dict[str, float]) -> None:
-    _check_finite(metrics, mem.env_steps)
+    check_finite(metrics, mem.env_steps)
     for key, value in metrics.items():
         mem.window.setdefault(key, []).append(value)
 
@@ -533,63 +507,3 @@ def _report(mem: _Member, learner: Learner, names: tuple[str, ...], clock: _Cloc
             }
         )
         mem.last_progress = now
-
-
-def evaluate(
-    cfg: RunConfig,
-    info: EnvInfo,
-    learner: Learner,
-    scheme: RewardScheme,
-    episodes: int,
-    record: bool = False,
-    member: int = 0,
-) -> EvalResult:
-    """Greedy episodes of `learner`'s `member` (no exploration); returns per-objective means, a step-by-step
-    trace and, with `record`, the frames of the first episode."""
-    env = make_env(cfg, render_mode="rgb_array" if record else None)
-    frames: list[np.ndarray] | None = [] if record else None
-    names = info.objective_names
-    rows: list[dict[str, Any]] = []
-    totals, lengths, balanced = [], [], []
-    try:
-        for episode in range(episodes):
-            obs, state = env.reset(seed=cfg.seed + 10_000 + episode)
-            policy = learner.policy(member)
-            done, t, ret_w = False, 0, 0.0
-            total = np.zeros(info.reward_dim)
-            while not done:
-                if frames is not None and episode == 0:
-                    # render_mode="rgb_array": one RGB array per call (Gymnasium types the return of every mode)
-                    frames.append(cast(np.ndarray, env.render()))
-                action = policy(obs)
-                with torch.no_grad():
-                    batch = obs_util.to_tensor(obs_util.stack([obs]))
-                    w = scheme.weights(batch, torch.tensor([action]))[0].numpy()
-                next_obs, step_reward, term, trunc, next_state = env.step(action)
-                reward = np.asarray(step_reward)  # a reward VECTOR (MO-Gymnasium); Gymnasium types it a scalar
-                described = _scalars(state)
-                if not described and isinstance(obs, np.ndarray) and obs.ndim == 1:  # e.g. an mo: env
-                    described = {f"obs{i}": v.item() for i, v in enumerate(obs)}
-                row = {"episode": episode, "step": t, **described, "action": action}
-                row.update({f"w_{n}": float(v) for n, v in zip(names, w, strict=True)})
-                row.update({f"r_{n}": float(v) for n, v in zip(names, reward, strict=True)})
-                rows.append(row)
-                total += reward
-                ret_w += float(np.dot(w, reward))
-                obs, state, done, t = next_obs, next_state, term or trunc, t + 1
-            if frames is not None and episode == 0:
-                frames.append(cast(np.ndarray, env.render()))
-            totals.append(total)
-            lengths.append(t)
-            balanced.append(ret_w)
-    finally:
-        env.close()
-    mean = np.mean(totals, axis=0)
-    metrics = {f"eval/{n}": float(v) for n, v in zip(names, mean, strict=True)}
-    metrics["eval/ep_len"] = float(np.mean(lengths))
-    metrics["eval/balanced_return"] = float(np.mean(balanced))
-    return EvalResult(metrics, pd.DataFrame(rows), frames)
-
-
-def _scalars(info: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in info.items() if np.isscalar(v)}

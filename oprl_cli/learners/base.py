@@ -8,12 +8,13 @@ arithmetic, not dispatch, so P stays 1). A new learner is one file implementing 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
 import torch
 
+from oprl_cli import obs as obs_util
 from oprl_cli.balance.base import RewardScheme
 
 
@@ -24,8 +25,9 @@ class Learner(Protocol):
         """Each member's actions for its envs; exploring at `env_steps[m]`, greedy where it is None."""
         ...
 
-    def observe(self, steps: Mapping[int, tuple[Any, np.ndarray, Any]]) -> None:
-        """Store each member's (obs, actions, StepBatch) of this iteration: every member whose envs stepped."""
+    def observe(self, members: list[int], obs: Any, actions: np.ndarray, step: Any) -> None:
+        """Store the vector step of each member in `members` (every member whose envs stepped): obs,
+        actions and the StepBatch's fields stacked [k, n_envs, ...], row i member members[i]."""
         ...
 
     def updates_due(self, m: int, steps_before: int, steps_after: int) -> int: ...
@@ -94,9 +96,8 @@ class SingleMember:
     def act(self, obs: Sequence[Any], env_steps: Sequence[int | None]) -> list[np.ndarray]:
         return [self.learner.act(obs[0], env_steps[0])]
 
-    def observe(self, steps: Mapping[int, tuple[Any, np.ndarray, Any]]) -> None:
-        for obs, actions, step in steps.values():
-            self.learner.observe(obs, actions, step)
+    def observe(self, members: list[int], obs: Any, actions: np.ndarray, step: Any) -> None:
+        self.learner.observe(obs_util.index(obs, 0), actions[0], type(step)(*(obs_util.index(f, 0) for f in step)))
 
     def updates_due(self, m: int, steps_before: int, steps_after: int) -> int:
         return self.learner.updates_due(steps_before, steps_after)

@@ -9,7 +9,7 @@ what one member's does.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -85,38 +85,27 @@ class DQN:
         """Epsilon-greedy per member at its training step; greedy where `env_steps[m]` is None."""
         with torch.no_grad():
             greedy = self.q(torch.from_numpy(np.stack(obs))).argmax(-1).numpy()
-        out, n = [], greedy.shape[1]
+        n = greedy.shape[1]
         for m, steps in enumerate(env_steps):
             if steps is None:
-                out.append(greedy[m])
                 continue
             rng, eps = self.rngs[m], self.epsilon(m, steps)
             if n == 1:  # scalar draws: the same stream as arrays of one, ~5x cheaper (a population's case)
                 explore, action = rng.random() < eps, rng.integers(0, self.n_actions)
-                out.append(np.array([action if explore else greedy[m, 0]], dtype=np.int64))
+                if explore:
+                    greedy[m, 0] = action
                 continue
             explore = rng.random(n) < eps
-            out.append(np.where(explore, rng.integers(0, self.n_actions, size=n), greedy[m]))
-        return out
+            greedy[m] = np.where(explore, rng.integers(0, self.n_actions, size=n), greedy[m])
+        return list(greedy)
 
-    def observe(self, steps: Mapping[int, tuple[np.ndarray, np.ndarray, StepBatch]]) -> None:
-        """Store each member's vector step (obs, actions, the `StepBatch` that followed `act`) in one
-        write; s' is the TRUE next state, and a member that does not discount ticks stores 1 tick."""
-        members = np.fromiter(steps, dtype=np.int64, count=len(steps))
-        if not len(members):
-            return
-        obs, actions, batches = zip(*steps.values(), strict=True)
-        ticks = np.stack([b.ticks for b in batches])
-        ticks[~self.discount_ticks[members]] = 1.0
-        self.replay.add(
-            members,
-            np.stack(obs),
-            np.stack(actions),
-            np.stack([b.rewards for b in batches]),
-            np.stack([b.final_obs for b in batches]),
-            np.stack([b.terminated for b in batches]),
-            ticks,
-        )
+    def observe(self, members: list[int], obs: np.ndarray, actions: np.ndarray, step: StepBatch) -> None:
+        """Store the vector step of every member in `members` (fields [k, n_envs, ...], row i: member
+        members[i]) in one write; s' is the TRUE next state, and a member that does not discount ticks
+        stores 1 tick."""
+        rows = np.asarray(members, dtype=np.int64)
+        ticks = np.where(self.discount_ticks[rows, None], step.ticks, np.float32(1.0))
+        self.replay.add(rows, obs, actions, step.rewards, step.final_obs, step.terminated, ticks)
 
     def policy(self, m: int) -> Callable[[np.ndarray], int]:
         """Member m's greedy single-env policy (evaluation)."""
