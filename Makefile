@@ -1,7 +1,8 @@
 # `make run`: the main job on the embedded default, a first look at the method (issue 18): one setting of
 # each scheme of the paper's charging & delivery grid (main-only gamma 0.95, fixed [0.5, 0.5], eq. (10)
-# with delta 9, OP-RL), 3 seeds each, at the medium budget (100,000 env steps a run, where main-only has
-# converged; eq. (10) is still climbing), tracked in ./mlruns/, then its tables and figures in results/first-look/.
+# with delta 7, OP-RL), 3 seeds each, at the first-look budget (200,000 env steps a run, where main-only
+# and eq. (10) with delta 7 have converged near 11 deliveries), tracked in ./mlruns/, then its tables and
+# figures in results/first-look/ (the reference result: results/reference-first-look/).
 # The whole grid: `oprl compare baselines --budget paper` (results/delivery/ comes from that budget).
 # `make test`: lint, the type check (mypy: the package, strict on balance/learners/trainer) and the test
 # suite. Both set up .venv first, from requirements.lock.
@@ -29,11 +30,11 @@ $(STAMP): $(LOCK) pyproject.toml
 	$(BIN)/pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-FIRST_LOOK := --only main:gamma0.95 --only fixed:w0.5-0.5 --only dynamic:eq10-delta9 --only oprl
+FIRST_LOOK := --only main:gamma0.95 --only fixed:w0.5-0.5 --only dynamic:eq10-delta7 --only oprl
 
 run: $(STAMP)
-	$(BIN)/oprl compare baselines --env delivery --budget medium $(FIRST_LOOK)
-	$(BIN)/oprl table --env delivery --budget medium --out results/first-look
+	$(BIN)/oprl compare baselines --env delivery --budget first-look $(FIRST_LOOK)
+	$(BIN)/oprl table --env delivery --budget first-look --out results/first-look
 
 test: $(STAMP)
 	$(BIN)/ruff check oprl_cli envs tests
