@@ -66,7 +66,9 @@ def train(
     seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
     budget: Annotated[
         str | None,
-        typer.Option(help="Budget from experiments.toml (shipped: quick, medium, paper) \\[default: quick]."),
+        typer.Option(
+            help="Budget from experiments.toml (shipped: quick, medium, paper; delivery also first-look) \\[default: quick]."
+        ),
     ] = None,
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Override any setting: path=value (repeatable).")
@@ -320,7 +322,8 @@ def compare(
         int | None, typer.Option(help="Use seeds 0..N-1 \\[default: the env's seeds in experiments.toml].")
     ] = None,
     budget: Annotated[
-        str, typer.Option(help="Budget from experiments.toml (shipped: quick, medium, paper).")
+        str,
+        typer.Option(help="Budget from experiments.toml (shipped: quick, medium, paper; delivery also first-look)."),
     ] = "quick",
     only: Annotated[
         list[str] | None, typer.Option(help="Run only this grid, or GRID:SETTING for one of its settings (repeatable).")

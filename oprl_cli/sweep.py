@@ -158,8 +158,10 @@ def pack_populations(
 ) -> list[list[dict[str, Any]]]:
     """Children that can train as one population (the same `trainer.population_key`) in packs of at most
     `cap`, at least one pack per worker when there are enough of them (one population process per usable
-    core), dealt round-robin so each pack mixes the grids (OP-RL members spread their WeightUpdates).
-    Children without a key (A2C) and everything when `cap` is 1 run alone."""
+    core), and as many packs as fill every worker in each wave (5 packs on 2 workers would leave one
+    idle for the last wave; 6 smaller ones keep both busy), dealt round-robin so each pack mixes the
+    grids (OP-RL members spread their WeightUpdates). Children without a key (A2C) and everything when
+    `cap` is 1 run alone."""
     groups: dict[Any, list[dict[str, Any]]] = {}
     packs: list[list[dict[str, Any]]] = []
     for cfg, member in members:
@@ -170,6 +172,7 @@ def pack_populations(
             groups.setdefault(key, []).append(member)
     for group in groups.values():
         n = max(-(-len(group) // cap), min(workers, len(group)))
+        n = min(len(group), -(-n // workers) * workers)  # whole waves
         packs.extend(group[i::n] for i in range(n))
     return packs
 

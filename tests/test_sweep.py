@@ -161,7 +161,8 @@ def test_children_are_packed_by_what_they_can_share_one_pack_per_worker_at_least
     packs = pack_populations(members, 64, 2)
     assert [len(p) for p in packs] == [23, 22]
     assert sorted(m["name"] for p in packs for m in p) == sorted(c.run_name for c in cfgs)
-    assert [len(p) for p in pack_populations(members, 10, 2)] == [9] * 5
+    assert [len(p) for p in pack_populations(members, 10, 2)] == [8, 8, 8, 7, 7, 7]  # 3 whole waves of 2
+    assert [len(p) for p in pack_populations(members * 3 + members[:15], 64, 2)] == [38, 38, 37, 37]
     assert [len(p) for p in pack_populations(members, 1, 2)] == [1] * 45
     doom = [(c, {}) for _, c in expand("doom", "quick", experiments=EXPERIMENTS)][:4]
     assert [len(p) for p in pack_populations(doom, 64, 2)] == [1] * 4  # A2C children always run alone
