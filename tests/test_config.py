@@ -88,7 +88,9 @@ def test_unknown_key_suggests_the_closest():
 def test_unknown_env_and_budget():
     with pytest.raises(ConfigError, match="unknown env 'doom2'; allowed: delivery"):
         resolve("doom2", "quick", {}, EXPERIMENTS)
-    with pytest.raises(ConfigError, match="unknown budget 'huge' for env 'delivery'; allowed: quick, medium, first-look, paper"):
+    with pytest.raises(
+        ConfigError, match="unknown budget 'huge' for env 'delivery'; allowed: quick, medium, first-look, paper"
+    ):
         resolve("delivery", "huge", {}, EXPERIMENTS)
 
 
