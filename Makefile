@@ -4,7 +4,7 @@
 # and eq. (10) with delta 7 have converged near 11 deliveries), tracked in ./mlruns/, then its tables and
 # figures in results/first-look/ (the reference result: results/reference-first-look/).
 # The whole grid: `oprl compare baselines --budget paper` (results/delivery/ comes from that budget).
-# `make test`: lint, the type check (mypy: the package, strict on balance/learners/trainer) and the test
+# `make test`: lint, the type check (mypy: the package, strict on the model, learners, training loop) and the test
 # suite. Both set up .venv first, from requirements.lock.
 # `make lock`: re-resolve requirements.lock from pyproject.toml (+ constraints.txt) after a dependency change.
 # `make fresh-clone-check`: clone HEAD into a temporary folder and run `make test` there from nothing.
