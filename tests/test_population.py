@@ -125,8 +125,9 @@ def test_stacked_q_gradients_land_in_flat_grad_bit_for_bit():
 
 
 def test_the_one_env_fast_paths_give_the_general_paths_batches_and_rows():
-    """A population steps one env per member; its vector-env step and replay write skip the general
-    path's lists and fancy indexing, and must give exactly what that path gives."""
+    """Members on other envs than delivery step one env each; that vector-env step skips the general
+    path's lists and must give exactly what that path gives. The replay stores the same rows whether a
+    write carries one row or two (a population writes one per member and step)."""
     from oprl_cli.buffers import ReplayBuffer
     from oprl_cli.vec_env import make_vec_env
 
@@ -145,7 +146,7 @@ def test_the_one_env_fast_paths_give_the_general_paths_batches_and_rows():
         transitions.append((obs, a, step.rewards, step.final_obs, step.terminated, step.ticks))
         obs = step.obs
     assert episodes > 3  # autoresets crossed
-    # the replay: one row per write (the fast path) against two rows per write (the general path)
+    # the replay: one row per write against two rows per write
     one, two = ReplayBuffer(50, (4,), 2, 2), ReplayBuffer(50, (4,), 2, 2)
     for t in transitions:
         one.add(np.array([1]), *(x[None] for x in t))
