@@ -59,7 +59,7 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
     """(median seconds per learner update, env steps per update) with a full replay / real rollout."""
     from oprl_cli import obs as obs_util
     from oprl_cli.trainer import build
-    from oprl_cli.vec_env import StepBatch, make_vec_env
+    from oprl_cli.vec_env import make_vec_env, stack_steps
 
     info, scheme, learner = build(cfg)
     venv = make_vec_env(cfg)
@@ -69,9 +69,7 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
     while True:
         actions = learner.act([obs], [steps])[0]
         step = venv.step(actions)
-        learner.observe(
-            [0], obs_util.index(obs, None), actions[None], StepBatch(*(obs_util.index(f, None) for f in step))
-        )
+        learner.observe([0], obs_util.stack_members([obs]), actions[None], stack_steps([step]))
         obs = step.obs
         before, steps = steps, steps + cfg.n_envs
         if learner.updates_due(0, before, steps) and (cfg.learner != "dqn" or steps >= 5_000):
@@ -86,9 +84,7 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
             while not learner.updates_due(0, 0, 0):
                 actions = learner.act([obs], [steps])[0]
                 step = venv.step(actions)
-                learner.observe(
-                    [0], obs_util.index(obs, None), actions[None], StepBatch(*(obs_util.index(f, None) for f in step))
-                )
+                learner.observe([0], obs_util.stack_members([obs]), actions[None], stack_steps([step]))
                 obs = step.obs
     venv.close()
     if cfg.learner == "a2c":

@@ -26,6 +26,14 @@ def stack(items: Sequence[Obs]) -> Obs:
     return np.stack(items)
 
 
+def stack_members(items: Sequence[Obs]) -> Obs:
+    """Population members' batches stacked on a new leading member axis; one member's as a view (the
+    population of one that a single run is pays no copy)."""
+    if len(items) == 1:
+        return tree_map(lambda value: np.asarray(value)[None], items[0])
+    return stack(items)
+
+
 def concat(items: Sequence[Obs]) -> Obs:
     """Concatenates batches along their leading axis."""
     if isinstance(items[0], dict):

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 import torch
@@ -30,7 +30,7 @@ from oprl_cli.learners.networks import QNetwork
 from oprl_cli.population_envs import PopulationEnvs
 from oprl_cli.registry import make_env
 from oprl_cli.stops import Diverged, Interrupted, check_finite, stop_requests
-from oprl_cli.vec_env import StepBatch
+from oprl_cli.vec_env import StepBatch, stack_steps
 
 LogFn = Callable[[dict[str, float], int], None]
 ProgressFn = Callable[[dict[str, Any]], None]
@@ -331,11 +331,9 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
                         stepped.append(mem)
                 if stepped:
                     # every stepped member's (obs, actions, step) stacked [k, n_envs, ...]: one replay write
-                    obs = _stack([mem.obs for mem in stepped])
+                    obs = obs_util.stack_members([mem.obs for mem in stepped])
                     acted = np.stack([actions[mem.index] for mem in stepped])
-                    batch = StepBatch(
-                        *(_stack(field) for field in zip(*(steps[m.index] for m in stepped), strict=True))
-                    )
+                    batch = stack_steps([cast(StepBatch, steps[mem.index]) for mem in stepped])
                     try:
                         learner.observe([mem.index for mem in stepped], obs, acted, batch)
                     except Exception as exc:  # noqa: BLE001 -- a batched write fails every member in it
@@ -399,13 +397,6 @@ def _fail_alone(mem: _Member, work: Callable[..., None], *args: Any) -> None:
         work(*args)
     except Exception as exc:  # noqa: BLE001 -- returned to the member's runner, which records it
         mem.error = exc
-
-
-def _stack(items: Sequence[Any]) -> Any:
-    """Members' arrays (or dicts of arrays) stacked on a new leading axis; one member's as a view."""
-    if len(items) == 1:
-        return obs_util.tree_map(lambda value: np.asarray(value)[None], items[0])
-    return obs_util.stack(items)
 
 
 def _after_step(

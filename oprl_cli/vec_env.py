@@ -50,6 +50,11 @@ class StepBatch(NamedTuple):
     """[n_envs] float32: the time steps each env's action took (learners discount s' by gamma^ticks)."""
 
 
+def stack_steps(batches: Sequence[StepBatch]) -> StepBatch:
+    """Members' vector steps as one batch, every field [k, n_envs, ...] (`Learner.observe` takes them so)."""
+    return StepBatch(*(obs_util.stack_members(field) for field in zip(*batches, strict=True)))
+
+
 class SyncVecEnv:
     """Steps `n` envs in lock-step in this process."""
 
