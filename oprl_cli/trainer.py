@@ -19,6 +19,7 @@ import torch
 from gymnasium import spaces
 
 from oprl_cli import obs as obs_util
+from oprl_cli.allocator import keep_freed_memory
 from oprl_cli.balance import RewardScheme, Trajectory, has_network, make_scheme
 from oprl_cli.config import RunConfig
 from oprl_cli.env_info import EnvInfo, env_info
@@ -80,6 +81,7 @@ def build_population(cfgs: list[RunConfig]) -> tuple[EnvInfo, list[RewardScheme]
     net draws from torch's RNG), then its Q-network. Returns also each member's torch RNG state after that
     (a population keeps one per member; a population of one uses torch's global RNG as it goes)."""
     torch.set_num_threads(cfgs[0].torch_threads)
+    keep_freed_memory()  # allocator.py: an update's tensors reused, not page-faulted in afresh
     probe = make_env(cfgs[0])
     info = env_info(probe)
     probe.close()

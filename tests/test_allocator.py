@@ -1,0 +1,59 @@
+"""allocator.py: a training process reuses freed tensor memory instead of faulting fresh pages in."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+_CHILD = """
+import json, resource, sys, numpy as np, torch
+from gymnasium import spaces
+from torch.nn import functional as F
+from oprl_cli.allocator import keep_freed_memory
+from oprl_cli.learners.batched import BatchedQ
+from oprl_cli.learners.networks import QNetwork
+torch.set_num_threads(1)
+fixed = keep_freed_memory() if sys.argv[1] == "fixed" else False
+P, N = 38, 64  # the delivery Q-network's update for a sweep's population (batch 64)
+q = BatchedQ([QNetwork(spaces.Box(0, 20, (4,), np.float32), 4, [100, 50]) for _ in range(P)])
+obs, act, target = torch.rand(P, N, 4) * 20, torch.randint(0, 4, (P, N, 1)), torch.randn(P, N)
+def update():
+    q.zero_grad()
+    F.smooth_l1_loss(q(obs).gather(2, act).squeeze(2), target, reduction="none").mean(1).sum().backward()
+for _ in range(10):
+    update()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    update()
+print(json.dumps({"fixed": fixed, "faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before}))
+"""
+
+
+def _faults(mode: str) -> dict[str, int]:
+    out = subprocess.run([sys.executable, "-c", _CHILD, mode], check=True, capture_output=True, text=True).stdout
+    result: dict[str, int] = json.loads(out.strip().splitlines()[-1])
+    return result
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_freed_tensors_come_back_from_the_heap_without_page_faults():
+    default, fixed = _faults("default"), _faults("fixed")
+    assert fixed["fixed"], "keep_freed_memory() did not take on this glibc"
+    # default: each update's activations and gradients come back as fresh pages (~100 faults an update
+    # here, 50 updates); fixed: the heap's pages again (a few faults an update)
+    assert default["faults"] > 50 * 20, default
+    assert fixed["faults"] < default["faults"] / 5, (default, fixed)
+
+
+def test_a_population_process_fixes_the_allocator():
+    code = (
+        "import dataclasses, json; from oprl_cli import allocator; from oprl_cli.experiments import expand;"
+        "from oprl_cli.trainer import build_population;"
+        "c = [dataclasses.replace(c, total_steps=10) for _, c in expand('delivery', 'quick')][:2];"
+        "build_population(c); print(json.dumps(allocator._done))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    assert json.loads(out.strip().splitlines()[-1]) is sys.platform.startswith("linux")
