@@ -124,6 +124,43 @@ def test_stacked_q_gradients_land_in_flat_grad_bit_for_bit():
         assert not torch.equal(q(x).detach(), before)  # the leaves see the step
 
 
+def test_stacked_q_is_each_members_own_qnetwork_and_adam_under_torch_adam():
+    """Ground truth for the stacked network: each member's Q values, and after Adam steps its weights and
+    Adam's moments, are what autograd and `torch.optim.Adam` give its own `QNetwork`; the moments a
+    checkpoint holds are laid out as the weight blocks [in, out], then the biases."""
+    from gymnasium import spaces
+
+    from oprl_cli.learners.batched import BatchedQ, MemberAdam
+    from oprl_cli.learners.networks import QNetwork
+
+    torch.manual_seed(0)
+    space = spaces.Box(np.zeros(4, np.float32), np.full(4, 20, np.float32))
+    nets = [QNetwork(space, 4, [100, 50]) for _ in range(3)]
+    q = BatchedQ(nets)
+    opt = MemberAdam([q.flat], torch.full((3,), 1e-3))
+    theirs = [torch.optim.Adam(n.parameters(), lr=1e-3) for n in nets]
+    x, act = torch.rand(3, 64, 4) * 20, torch.randint(0, 4, (3, 64, 1))
+    for _ in range(3):
+        opt.zero_grad()
+        ours = q(x)
+        ours.gather(2, act).pow(2).mean(1).sum().backward()
+        for m, net in enumerate(nets):
+            theirs[m].zero_grad()
+            alone = net(x[m])
+            torch.testing.assert_close(ours[m].detach(), alone.detach(), rtol=1e-5, atol=1e-5)
+            alone.gather(1, act[m]).pow(2).mean().backward()
+            theirs[m].step()
+        opt.step(torch.ones(3, dtype=torch.bool))
+    for m, net in enumerate(nets):
+        torch.testing.assert_close(q.member_state(m), net.state_dict(), rtol=1e-5, atol=1e-6)
+        params = [p for name, p in net.named_parameters() if name.startswith("head.")]
+        state = [theirs[m].state[p] for p in params[0::2] + params[1::2]]  # weights, then biases
+        saved = opt.member_state(m)
+        for key in ("exp_avg", "exp_avg_sq"):
+            blocks = [s[key].t().reshape(-1) if s[key].dim() == 2 else s[key] for s in state]
+            torch.testing.assert_close(saved[key][0], torch.cat(blocks), rtol=1e-4, atol=1e-9)
+
+
 def test_the_one_env_fast_paths_give_the_general_paths_batches_and_rows():
     """Members on other envs than delivery step one env each; that vector-env step skips the general
     path's lists and must give exactly what that path gives. The replay stores the same rows whether a
