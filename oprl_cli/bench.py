@@ -10,7 +10,9 @@ Every figure is the median of `repeats` runs with its spread (min-max). Sections
 - balancer: one OP-RL WeightUpdate phase and the OP-Pareto ranking as the buffer size M grows, with the
   fitted growth exponent (log-log slope);
 - tracking: the share of a quick run's wall time spent in MLflow calls;
-- memory: peak resident memory of a quick run and of a sweep worker.
+- memory: peak resident memory of a quick run and of a sweep worker;
+- sweep (only with `--only sweep`: ~40+ min at full size): the wall time of the paper-budget delivery
+  sweep (bench_population.py).
 Results go to `<out>/bench.json`, `<out>/README.md`, and an MLflow run of experiment `oprl-bench`.
 The delivery and doom sections live in bench_envs.py, the population section in bench_population.py;
 what they share (Figure, Sizes) in bench_base.py.
@@ -35,12 +37,15 @@ import numpy as np
 
 from oprl_cli.bench_base import Figure, Sizes, delivery_cfg, median_time
 from oprl_cli.bench_envs import bench_delivery, bench_doom
-from oprl_cli.bench_population import bench_population
+from oprl_cli.bench_population import bench_population, bench_sweep
 
 if TYPE_CHECKING:
     from mlflow import MlflowClient
 
 SECTIONS = ("delivery", "population", "doom", "balancer", "tracking", "memory")
+"""What `oprl bench` runs without `--only`."""
+OPTIONAL = ("sweep",)
+"""Sections run only when named with `--only`."""
 
 
 # -- OP-RL balancer ------------------------------------------------------------------------------------------
@@ -208,6 +213,7 @@ BENCHES = {
     "balancer": bench_balancer,
     "tracking": bench_tracking,
     "memory": bench_memory,
+    "sweep": bench_sweep,
 }
 
 

@@ -62,6 +62,10 @@ class Sizes:
     """Bradley-Terry steps per WeightUpdate phase (delivery's setting in experiments.toml)."""
     population_steps: int = 6_000
     """Env steps per member in the population section (learning starts at 1,000)."""
+    sweep_budget: str = "paper"
+    sweep_seeds: int = 3
+    sweep_only: tuple[str, ...] = ()
+    """The sweep section's `oprl compare baselines --env delivery` (default: the 45 paper children)."""
 
     @classmethod
     def quick(cls) -> Sizes:
@@ -75,6 +79,9 @@ class Sizes:
             buffer_sizes=(100, 300, 1000, 3000),
             weight_updates=20,
             population_steps=2_000,
+            sweep_budget="quick",
+            sweep_seeds=1,
+            sweep_only=("main:gamma0.95", "fixed:w0.5-0.5"),
         )
 
 

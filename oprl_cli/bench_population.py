@@ -1,10 +1,16 @@
-"""`oprl bench --only population`: env steps/s of population training against the single-run trainer.
+"""`oprl bench --only population`: env steps/s of population training against the single-run trainer;
+`oprl bench --only sweep`: the wall time of a whole delivery sweep as `oprl compare` runs it.
 
 Each figure trains the first P children of the paper's charging & delivery grid (main, fixed, dynamic and
 OP-RL members mixed, as `oprl compare` packs them) as ONE population in a fresh process on one core, and
 reports member env steps per second of the training loop (evaluation excluded) and the process's peak
 resident memory. The limit is P = 1 (the single-run trainer: `oprl train` is a population of one)
 measured in the same bench run, so the ratio is the speed-up over running the P children one by one.
+
+The sweep section runs `oprl compare baselines --env delivery` at `Sizes.sweep_budget` (the paper budget:
+45 children of 400,000 env steps at 3 seeds; ~40+ min on 2 cores, so it is not in the default set of
+sections) into a fresh store with the default workers and packing, once, and reports its wall time against
+issue 17's target (25 min for the 45 paper children) and the member env steps/s it sustained.
 """
 
 from __future__ import annotations
@@ -12,6 +18,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
+import time
+from pathlib import Path
 
 from oprl_cli.bench_base import Figure, Sizes
 
@@ -65,3 +74,40 @@ def bench_population(sizes: Sizes) -> list[Figure]:
             )
         )
     return figures
+
+
+SWEEP_TARGET_MIN = 25.0
+"""Issue 17's target for the 45 paper-budget delivery children on 2 cores."""
+
+
+def bench_sweep(sizes: Sizes) -> list[Figure]:
+    from oprl_cli.experiments import expand
+    from oprl_cli.tracking import Tracker
+
+    only = [arg for grid in sizes.sweep_only for arg in ("--only", grid)]
+    children = expand("delivery", sizes.sweep_budget, sizes.sweep_seeds, list(sizes.sweep_only) or None)
+    member_steps = sum(cfg.total_steps for _, cfg in children)
+    with tempfile.TemporaryDirectory() as tmp:
+        store = f"sqlite:///{Path(tmp) / 'mlflow.db'}"
+        cmd = [sys.executable, "-c", "from oprl_cli.cli import main; main()", "compare", "baselines"]
+        cmd += ["--env", "delivery", "--budget", sizes.sweep_budget, "--seeds", str(sizes.sweep_seeds), *only]
+        start = time.perf_counter()
+        subprocess.run([*cmd, "--tracking-uri", store], check=True, capture_output=True)
+        wall = time.perf_counter() - start
+        finished = [r for r in Tracker(store).search_runs("oprl-delivery") if "mlflow.parentRunId" in r.data.tags]
+        if len(finished) != len(children) or any(r.info.status != "FINISHED" for r in finished):
+            raise RuntimeError(f"the benched sweep left {len(finished)} of {len(children)} children, not all FINISHED")
+    what = f"{len(children)} children, {sizes.sweep_budget} budget, {sizes.sweep_seeds} seed(s), default workers"
+    target = SWEEP_TARGET_MIN if sizes.sweep_budget == "paper" and len(children) == 45 else None
+    return [
+        Figure(
+            "sweep",
+            f"delivery sweep ({sizes.sweep_budget} budget), wall time",
+            "min",
+            [wall / 60],
+            "issue 17's target" if target else "",
+            target,
+            notes=what + (" (ratio > 1: slower than the target)" if target else ""),
+        ),
+        Figure("sweep", "delivery sweep, member env steps/s", "env steps/s", [member_steps / wall], notes=what),
+    ]

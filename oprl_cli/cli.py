@@ -420,7 +420,10 @@ def bench(
     quick: Annotated[bool, typer.Option("--quick", help="Small sizes: the whole bench in a few minutes.")] = False,
     only: Annotated[
         list[str] | None,
-        typer.Option(help="Run only this section (repeatable): delivery, doom, balancer, tracking, memory."),
+        typer.Option(
+            help="Run only this section (repeatable): delivery, population, doom, balancer, tracking, memory, "
+            "and sweep (the paper-budget delivery sweep's wall time, ~40+ min: only when named)."
+        ),
     ] = None,
     out: Annotated[Path, typer.Option(help="Folder for bench.json and README.md.")] = Path("results/bench"),
     tracking_uri: TrackingUri = None,
@@ -429,13 +432,13 @@ def bench(
 
     Example: oprl bench --quick --only population
     """
-    from oprl_cli.bench import SECTIONS, metric_key, run, write
+    from oprl_cli.bench import OPTIONAL, SECTIONS, metric_key, run, write
     from oprl_cli.bench_base import Sizes
 
     sections = list(dict.fromkeys(only or SECTIONS))
     for name in sections:
-        if name not in SECTIONS:
-            raise fail(f"--only {name!r}: unknown section; allowed: {', '.join(SECTIONS)}")
+        if name not in SECTIONS + OPTIONAL:
+            raise fail(f"--only {name!r}: unknown section; allowed: {', '.join(SECTIONS + OPTIONAL)}")
     tracker = open_tracker(tracking_uri)
     command = shlex.join(["oprl", *sys.argv[1:]])
     sizes = Sizes.quick() if quick else Sizes()

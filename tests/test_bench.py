@@ -41,5 +41,17 @@ def test_bench_refuses_an_unknown_section(tmp_path, store):
     assert result.returncode == 2
     assert (
         result.stderr.strip()
-        == "error: --only 'gpu': unknown section; allowed: delivery, population, doom, balancer, tracking, memory"
+        == "error: --only 'gpu': unknown section; allowed: delivery, population, doom, balancer, tracking, memory, sweep"
     )
+
+
+def test_bench_times_a_whole_sweep_as_oprl_compare_runs_it(tmp_path, store):
+    """The sweep section at its quick size (2 quick-budget children): a real `oprl compare` into a fresh
+    store, timed once; only a figure of the 45 paper children carries issue 17's 25-min target."""
+    from oprl_cli.bench_population import bench_sweep
+
+    figures = bench_sweep(Sizes.quick())
+    wall, rate = figures
+    assert wall.unit == "min" and len(wall.values) == 1 and wall.values[0] > 0 and wall.limit_value is None
+    assert "2 children, quick budget" in wall.notes
+    assert rate.median == pytest.approx(2 * 20_000 / (wall.values[0] * 60), rel=1e-6)
