@@ -13,6 +13,7 @@ code runs none of it, and its children are FAILED with that reason, so a rerun p
 
 from __future__ import annotations
 
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ from typing import Any
 
 from oprl_cli.backends.child import Backend, ChildResult, Event, source_fingerprint
 from oprl_cli.config import RunConfig
-from oprl_cli.runner import experiment_name, experiment_note, resumable, store_runs_view
+from oprl_cli.runner import experiment_name, experiment_note, process_identity, resumable, stale, store_runs_view
 from oprl_cli.tracking import Tracker
 from oprl_cli.trainer import population_key
 
@@ -89,6 +90,7 @@ def run_sweep(
     start = time.perf_counter()
     code = source_fingerprint()
     states = child_states(tracker, env)
+    _close_dead_sweeps(tracker, env)
     parent = tracker.start_run(
         experiment_name(env),
         f"{env}__sweep__{name}__{budget}",
@@ -98,6 +100,7 @@ def run_sweep(
             "budget": budget,
             "children": str(len(children)),
             "backend": backend.info["backend"],
+            **process_identity(),
         },
         {
             "workers": backend.workers,
@@ -175,6 +178,18 @@ def pack_populations(
         n = min(len(group), -(-n // workers) * workers)  # whole waves
         packs.extend(group[i::n] for i in range(n))
     return packs
+
+
+def _close_dead_sweeps(tracker: Tracker, env: str) -> None:
+    """A sweep parent whose driver was killed outright (kill -9, the machine's session ending) stays
+    RUNNING; a rerun ends it KILLED. Only parents of THIS host whose driver pid is gone (`stale`): a
+    driver elsewhere has no heartbeat to judge it by. Parents of code older than 2026-12-17 carry no pid
+    and are left as they are."""
+    for run in tracker.search_runs(experiment_name(env), "attributes.status = 'RUNNING'"):
+        tags = run.data.tags
+        if tags.get("sweep") and tags.get("mlflow.parentRunId") is None and "pid" in tags:
+            if tags.get("host") == socket.gethostname() and stale(run):
+                tracker.end_run(run.info.run_id, "KILLED", {"error": "its driver process ended before the sweep did"})
 
 
 def _close_orphans(tracker: Tracker, env: str, parent_run_id: str) -> None:

@@ -118,6 +118,37 @@ def test_sweep_is_idempotent_and_children_have_the_parent(tmp_path, store):
     assert len([r for r in runs if "config_hash" in r.data.tags]) == 6
 
 
+def test_a_rerun_ends_the_sweep_runs_whose_driver_died_on_this_host_and_only_those(tmp_path, store):
+    """A driver killed outright (kill -9, a session ending) leaves its sweep run RUNNING; the next sweep of
+    the env ends it KILLED. A parent whose driver lives, one from another host (no way to judge it from
+    here) and one without process tags (code before 2026-12-17) stay as they are."""
+    import socket
+
+    from oprl_cli.runner import process_identity
+
+    tracker = Tracker(store)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    here = process_identity()
+    planted = {
+        "dead": {**here, "pid": str(dead.pid)},
+        "alive": here,
+        "elsewhere": {**here, "host": socket.gethostname() + "-other", "pid": str(dead.pid)},
+        "legacy": {},
+    }
+    ids = {}
+    for name, tags in planted.items():
+        handle = tracker.start_run("oprl-delivery", f"delivery__sweep__{name}", {"sweep": "baselines", **tags}, {})
+        ids[name] = handle.run_id
+    result = run_sweep("baselines", "delivery", "tiny", [], tracker, LocalBackend(1), "test")
+    client = MlflowClient(store)
+    status = {name: client.get_run(run_id).info.status for name, run_id in ids.items()}
+    assert status == {"dead": "KILLED", "alive": "RUNNING", "elsewhere": "RUNNING", "legacy": "RUNNING"}
+    assert client.get_run(ids["dead"]).data.tags["error"] == "its driver process ended before the sweep did"
+    new = client.get_run(result.parent_run_id)
+    assert new.info.status == "FINISHED" and new.data.tags["pid"] == str(os.getpid())
+
+
 def child_runs(store):
     client = MlflowClient(store)
     runs = client.search_runs([client.get_experiment_by_name("oprl-delivery").experiment_id])
