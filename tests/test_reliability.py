@@ -301,6 +301,8 @@ def test_a_sweep_rerun_resumes_children_left_running_by_a_killed_driver(tmp_path
     again = oprl_cli(*sweep_cmd(store, experiments, "--only", "oprl"), timeout=300)
     assert again.returncode == 0, again.stderr
     assert sorted(by_hash(store).values()) == [["FINISHED"]] * 4
+    parents = sorted((r.info.start_time, r.info.status) for r in all_runs(store)[1] if "sweep" in r.data.tags)
+    assert [status for _, status in parents] == ["KILLED", "FINISHED"]  # the dead driver's sweep run ended
 
 
 def _with(path, value):
