@@ -3,9 +3,9 @@
 glibc's malloc serves a large request (above a threshold that adapts between 128 KiB and 32 MiB) with a
 fresh `mmap` and returns it with `munmap` on free, and trims the top of its heap whenever more than twice
 that threshold is free. A population's update allocates and frees a few dozen tensors of 0.1-1 MB each
-(activations, their gradients, the TD targets: [P, batch, hidden] floats), so with the defaults every one
-of them came back as fresh pages: one page fault per 4 KiB touched, every update. With both thresholds
-fixed (`mallopt`) those tensors are reused from the heap. Measured on the delivery grid's first 38
+(activations, their gradients, the TD targets: [P, batch, hidden] floats), and with the defaults much of
+that memory went back to the kernel and came back as fresh pages, one fault per 4 KiB touched: ~256
+faults an update at P = 38 against ~10 with both thresholds fixed (`mallopt`; tests/test_allocator.py). Measured on the delivery grid's first 38
 children as one population (one core, same session, alternating): 9.2-9.4 -> 6.8 ms an update,
 4,469-4,614 -> 5,640-5,695 member env steps/s; a lone run (P = 1) 703-712 -> 754-813. Nothing numerical
 changes (the same operations on memory from another place). Peak memory is the same peak; the heap just
@@ -36,11 +36,11 @@ def keep_freed_memory() -> bool:
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-        gnu_version = libc.gnu_get_libc_version  # glibc only: musl's mallopt is a stub
-    except (OSError, AttributeError):
+    except OSError:
         return False
-    del gnu_version
+    if not hasattr(libc, "gnu_get_libc_version"):  # not glibc: musl's mallopt is a stub
+        return False
+    mallopt = libc.mallopt
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     _done = bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     return _done
