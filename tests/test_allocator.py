@@ -57,3 +57,31 @@ def test_a_population_process_fixes_the_allocator():
     )
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
     assert json.loads(out.strip().splitlines()[-1]) is sys.platform.startswith("linux")
+
+
+_TRAIN = """
+import dataclasses, hashlib, sys, torch
+import oprl_cli.trainer as trainer
+from oprl_cli.experiments import expand
+if sys.argv[1] == "default":
+    trainer.keep_freed_memory = lambda: False  # glibc's own thresholds
+children = [c for _, c in expand("delivery", "quick")][:2]
+specs = [trainer.MemberSpec(dataclasses.replace(c, total_steps=1_500, eval_episodes=1)) for c in children]
+digest = hashlib.sha256()
+for result in trainer.train_population(specs):
+    for key, value in sorted(result.policy_state().items()):
+        digest.update(key.encode() + value.numpy().tobytes())
+    digest.update(repr(sorted(result.evaluation.metrics.items())).encode())
+print(digest.hexdigest())
+"""
+
+
+def test_the_allocator_setting_changes_no_number_of_a_training_run():
+    """Where tensors live is all it changes: the same population trained with glibc's default thresholds
+    and with the fixed ones ends with the same bytes in every member's network and evaluation."""
+
+    def digest(mode: str) -> str:
+        cmd = [sys.executable, "-c", _TRAIN, mode]
+        return subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
+
+    assert digest("default") == digest("fixed")
