@@ -82,7 +82,8 @@ SWEEP_TARGET_MIN = 25.0
 
 def bench_sweep(sizes: Sizes) -> list[Figure]:
     from oprl_cli.experiments import expand
-    from oprl_cli.tracking import Tracker
+    from oprl_cli.runner import experiment_name
+    from oprl_cli.tracking import MLFLOW_PARENT_RUN_ID, Tracker
 
     only = [arg for grid in sizes.sweep_only for arg in ("--only", grid)]
     children = expand("delivery", sizes.sweep_budget, sizes.sweep_seeds, list(sizes.sweep_only) or None)
@@ -94,7 +95,8 @@ def bench_sweep(sizes: Sizes) -> list[Figure]:
         start = time.perf_counter()
         subprocess.run([*cmd, "--tracking-uri", store], check=True, capture_output=True)
         wall = time.perf_counter() - start
-        finished = [r for r in Tracker(store).search_runs("oprl-delivery") if "mlflow.parentRunId" in r.data.tags]
+        runs = Tracker(store).search_runs(experiment_name("delivery"))
+        finished = [r for r in runs if MLFLOW_PARENT_RUN_ID in r.data.tags]
         if len(finished) != len(children) or any(r.info.status != "FINISHED" for r in finished):
             raise RuntimeError(f"the benched sweep left {len(finished)} of {len(children)} children, not all FINISHED")
     what = f"{len(children)} children, {sizes.sweep_budget} budget, {sizes.sweep_seeds} seed(s), default workers"
