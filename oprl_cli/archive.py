@@ -2,8 +2,8 @@
 
 `oprl export` writes, for every FINISHED child run of one env and budget and for their sweep runs: the
 run's name, status, start time, tags, params and final metrics, the small artifacts the tables open
-(`ARTIFACTS`; the policy only up to `MAX_POLICY_BYTES`), and every metric history, downsampled to about
-`MAX_POINTS` points (always keeping the last `KEEP_LAST` points, the minimum and the maximum, so what
+(`ARTIFACTS`; the policy only up to `MAX_POLICY_BYTES`), and every metric history but the speed and loss
+diagnostics (`HISTORIES_LEFT_OUT`: their final values only), downsampled to about `MAX_POINTS` points (always keeping the last `KEEP_LAST` points, the minimum and the maximum, so what
 the tables compute from a history — its last episodes, its best value — is exact). One gzip'd JSON
 file, written deterministically (sorted, no timestamp in the gzip header), a few MB for a paper sweep.
 
@@ -36,6 +36,10 @@ ARTIFACTS: dict[str, int | None] = {"config.toml": None, "eval_trace.csv": None,
 size (a Doom trace of 5 x 1,000 greedy steps is ~360 kB of CSV, ~10x smaller gzip'd); its policy
 (delivery's policy maps) up to MAX_POLICY_BYTES: a larger one (Doom's CNN) is left out, no table opens it."""
 MAX_POINTS, KEEP_LAST = 200, 20
+HISTORIES_LEFT_OUT = ("perf/", "train/")
+"""Histories no table or figure reads (the trainer's time shares and env steps/s, DQN's loss and Q values):
+their final values stay in `metrics`, their histories in the store. About half of an archive's histories:
+the 150-child paper sweep's archive 9.3 -> 5.2 MB."""
 
 
 def downsample(points: list[tuple[int, float]]) -> list[tuple[int, float]]:
@@ -65,7 +69,11 @@ def _record(tracker: Tracker, run: Any) -> dict[str, Any]:
         "tags": dict(sorted(run.data.tags.items())),
         "params": dict(sorted(run.data.params.items())),
         "metrics": dict(sorted(run.data.metrics.items())),
-        "histories": {k: downsample(tracker.metric_history(rid, k)) for k in sorted(run.data.metrics)},
+        "histories": {
+            k: downsample(tracker.metric_history(rid, k))
+            for k in sorted(run.data.metrics)
+            if not k.startswith(HISTORIES_LEFT_OUT)
+        },
         "artifacts": artifacts,
     }
 

@@ -144,14 +144,14 @@ class _TimedClient:
 
 
 def bench_tracking(sizes: Sizes) -> list[Figure]:
-    from oprl_cli.runner import execute
+    from oprl_cli.runner import execute, experiment_name
     from oprl_cli.tracking import Tracker
 
     shares, notes = [], ""
     for r in range(sizes.repeats):
         with tempfile.TemporaryDirectory() as tmp:
             tracker = Tracker(f"sqlite:///{Path(tmp) / 'mlflow.db'}")
-            tracker.experiment_id("oprl-delivery")  # the store exists, as after the first run
+            tracker.experiment_id(experiment_name("delivery"))  # the store exists, as after the first run
             timed = _TimedClient(tracker.client)
             tracker.client = cast("MlflowClient", timed)  # duck-types it: every call goes through __getattr__
             cfg = delivery_cfg(sizes, "oprl", seed=r)
@@ -179,6 +179,7 @@ def _child_peak_mb(args: list[str]) -> float:
 
 
 def bench_memory(sizes: Sizes) -> list[Figure]:
+    from oprl_cli.runner import experiment_name
     from oprl_cli.tracking import Tracker
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -191,7 +192,7 @@ def bench_memory(sizes: Sizes) -> list[Figure]:
         tracker = Tracker(store)
         workers = [
             r.data.metrics["perf/peak_rss_mb"]
-            for r in tracker.search_runs("oprl-delivery")
+            for r in tracker.search_runs(experiment_name("delivery"))
             if "perf/peak_rss_mb" in r.data.metrics and r.data.tags.get("scheme") == "dynamic"
         ]
     return [

@@ -104,3 +104,20 @@ def test_a_large_trace_is_exported_and_only_a_large_policy_is_left_out(tmp_path,
         assert archive.download_text(rid, "eval_trace.csv") == trace
         assert archive.download_text(rid, "config.toml") == "seed = 0\n"
         assert ("policy.pt" in record["artifacts"]) == (record["run_name"] == "small")
+
+
+def test_speed_and_loss_histories_are_left_out_with_their_final_values_kept(tmp_path, store):
+    """No table reads the `perf/` or `train/` histories: the archive keeps their last values only."""
+    tracker = Tracker(store)
+    handle = tracker.start_run(experiment_name("delivery"), "r", {"budget": "tiny", "config_hash": "h"}, {})
+    for step in range(3):
+        handle.log_metrics({"rollout/deliveries": step, "perf/sps": 10 * step, "train/loss": 0.5 / (step + 1)}, step)
+    handle.finish("FINISHED")
+    out = tmp_path / "runs.json.gz"
+    assert export(tracker, "delivery", "tiny", out) == 1
+    archive = Archive(out)
+    (rid,) = archive.records
+    assert archive.metric_history(rid, "rollout/deliveries") == [(0, 0.0), (1, 1.0), (2, 2.0)]
+    assert archive.metric_history(rid, "perf/sps") == [] and archive.metric_history(rid, "train/loss") == []
+    assert archive.records[rid]["metrics"]["perf/sps"] == 20.0
+    assert archive.records[rid]["metrics"]["train/loss"] == pytest.approx(0.5 / 3)
