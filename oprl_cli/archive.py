@@ -3,9 +3,10 @@
 `oprl export` writes, for every FINISHED child run of one env and budget and for their sweep runs: the
 run's name, status, start time, tags, params and final metrics, the small artifacts the tables open
 (`ARTIFACTS`; the policy only up to `MAX_POLICY_BYTES`), and every metric history but the speed and loss
-diagnostics (`HISTORIES_LEFT_OUT`: their final values only), downsampled to about `MAX_POINTS` points (always keeping the last `KEEP_LAST` points, the minimum and the maximum, so what
-the tables compute from a history — its last episodes, its best value — is exact). One gzip'd JSON
-file, written deterministically (sorted, no timestamp in the gzip header), a few MB for a paper sweep.
+diagnostics (`HISTORIES_LEFT_OUT`: their final values only), downsampled to about `MAX_POINTS` points
+(always keeping the last `KEEP_LAST` points, the minimum and the maximum, so what the tables compute
+from a history — its last episodes, its best value — is exact). One gzip'd JSON file, written
+deterministically (sorted, no timestamp in the gzip header), a few MB for a paper sweep.
 
 `Archive` answers the read calls of `tracking.Tracker` that `oprl_cli.tables` makes (search_runs,
 download_text, download_torch, metric_keys, metric_history), so `oprl table --archive FILE` rebuilds the
