@@ -4,10 +4,14 @@
 # and eq. (10) with delta 7 have converged near 11 deliveries), tracked in ./mlruns/, then its tables and
 # figures in results/first-look/ (the reference result: results/reference-first-look/).
 # The whole grid: `oprl compare baselines --budget paper` (results/delivery/ comes from that budget).
-# `make test`: lint, the type check (mypy: the package, strict on the model, learners, training loop) and the test
-# suite. Both set up .venv first, from requirements.lock.
+# `make test`: lint, the type check (mypy: the package, strict on the model, learners, training loop) and the fast
+# tier of the test suite, on every core. Both set up .venv first, from requirements.lock.
+# `make test-slow`: the end-to-end tier (tests/slow/: faults across processes, the Ray cluster and MLflow servers,
+# Doom training, learnability, every committed archive rebuilt, the sweep bench, the browser check).
+# tests/README.md says what lives where.
 # `make lock`: re-resolve requirements.lock from pyproject.toml (+ constraints.txt) after a dependency change.
-# `make fresh-clone-check`: clone HEAD into a temporary folder and run `make test` there from nothing.
+# `make fresh-clone-check`: clone HEAD into a temporary folder and run `make test` there from nothing (the venv
+# and each target timed apart).
 # `make browser-check`: the runs view of make run's store in a real headless browser (needs chromium).
 PYTHON ?= python3
 VENV := .venv
@@ -19,7 +23,7 @@ LOCK := requirements.lock
 #   make test TORCH_SOURCE='--extra-index-url <PyTorch CPU index>'
 TORCH_SOURCE ?= $(if $(wildcard /opt/wheels),--find-links /opt/wheels)
 
-.PHONY: run test lint lock fresh-clone-check browser-check clean
+.PHONY: run test test-slow lint lock fresh-clone-check browser-check clean
 
 # A new venv each time the lock changes (--clear: nothing left over from an earlier set), then exactly
 # the locked set with its hashes and no resolution (--no-deps), then oprl itself, built with the
@@ -36,10 +40,18 @@ run: $(STAMP)
 	$(BIN)/oprl compare baselines --env delivery --budget first-look $(FIRST_LOOK)
 	$(BIN)/oprl table --env delivery --budget first-look --out results/first-look
 
+# Workers: pytest-xdist, one per core; a module's fixtures (servers, a cluster, a swept store) stay on one
+# worker (xdist_group marks, --dist loadgroup). A test that hangs fails alone (pytest-timeout, seconds).
+PYTEST := $(BIN)/pytest -q -n auto --dist loadgroup --durations=15
+
 test: $(STAMP)
 	$(BIN)/ruff check oprl_cli envs tests
+	$(BIN)/ruff format --check oprl_cli envs tests
 	$(BIN)/mypy
-	$(BIN)/pytest -q --durations=10
+	$(PYTEST) -m "not slow" --timeout 300
+
+test-slow: $(STAMP)
+	$(PYTEST) -m slow --timeout 900
 
 lint: $(STAMP)
 	$(BIN)/ruff check oprl_cli envs tests
@@ -58,10 +70,18 @@ lock: $(STAMP)
 browser-check: $(STAMP)
 	$(BIN)/python -m oprl_cli.ui_check --store mlruns --env delivery --screenshot results/browser/runs-view.png
 
+# FRESH_TARGETS: what to run in the clone after its venv (default `test`; CI's pair: FRESH_TARGETS='test test-slow').
+FRESH_TARGETS ?= test
+
 fresh-clone-check:
-	@dir=$$(mktemp -d /tmp/oprl-fresh.XXXXXX) && git clone -q . $$dir/oprl && cd $$dir/oprl && \
-		start=$$(date +%s) && $(MAKE) test; rc=$$?; \
-		echo "fresh-clone-check: make test in a fresh clone of $$(git rev-parse --short HEAD) exited $$rc after $$(( $$(date +%s) - start )) s"; \
+	@rc=1; dir=$$(mktemp -d /tmp/oprl-fresh.XXXXXX) && git clone -q . $$dir/oprl && cd $$dir/oprl && \
+		start=$$(date +%s) && $(MAKE) $(STAMP) && venv=$$(date +%s) && \
+		for target in $(FRESH_TARGETS); do \
+			t0=$$(date +%s); $(MAKE) $$target; rc=$$?; \
+			echo "fresh-clone-check: make $$target exited $$rc after $$(( $$(date +%s) - t0 )) s"; \
+			[ $$rc -eq 0 ] || break; \
+		done; \
+		echo "fresh-clone-check: a fresh clone of $$(git rev-parse --short HEAD): venv from the lock $$(( $${venv:-$$(date +%s)} - start )) s; exit $$rc"; \
 		if [ $$rc -eq 0 ]; then rm -rf $$dir; else echo "fresh-clone-check: kept $$dir/oprl"; fi; exit $$rc
 
 clean:

@@ -28,7 +28,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
@@ -111,13 +111,17 @@ def bench_balancer(sizes: Sizes) -> list[Figure]:
                 notes="ranking + pair sampling + Bradley-Terry steps + retention",
             )
         )
-    ms = np.log(np.asarray(sizes.buffer_sizes, float))
     for label, series in (("OP-Pareto ranking", ranking), ("WeightUpdate phase", phase)):
-        slope = float(np.polyfit(ms, np.log(series), 1)[0])
+        slope = growth_exponent(sizes.buffer_sizes, series)
         figures.append(
             Figure("balancer", f"{label}: fitted growth exponent (time ~ M^k)", "k", [slope], notes="log-log fit")
         )
     return figures
+
+
+def growth_exponent(sizes: Sequence[float], times: Sequence[float]) -> float:
+    """k of time ~ size^k: the slope of the least-squares line through (log size, log time)."""
+    return float(np.polyfit(np.log(np.asarray(sizes, float)), np.log(np.asarray(times, float)), 1)[0])
 
 
 # -- tracking overhead ---------------------------------------------------------------------------------------

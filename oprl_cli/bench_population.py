@@ -87,7 +87,6 @@ def bench_sweep(sizes: Sizes) -> list[Figure]:
 
     only = [arg for grid in sizes.sweep_only for arg in ("--only", grid)]
     children = expand("delivery", sizes.sweep_budget, sizes.sweep_seeds, list(sizes.sweep_only) or None)
-    member_steps = sum(cfg.total_steps for _, cfg in children)
     with tempfile.TemporaryDirectory() as tmp:
         store = f"sqlite:///{Path(tmp) / 'mlflow.db'}"
         cmd = [sys.executable, "-c", "from oprl_cli.cli import main; main()", "compare", "baselines"]
@@ -99,6 +98,7 @@ def bench_sweep(sizes: Sizes) -> list[Figure]:
         finished = [r for r in runs if MLFLOW_PARENT_RUN_ID in r.data.tags]
         if len(finished) != len(children) or any(r.info.status != "FINISHED" for r in finished):
             raise RuntimeError(f"the benched sweep left {len(finished)} of {len(children)} children, not all FINISHED")
+        member_steps = sum(int(r.data.tags["env_steps"]) for r in finished)  # what the children ran, as recorded
     what = f"{len(children)} children, {sizes.sweep_budget} budget, {sizes.sweep_seeds} seed(s), default workers"
     target = SWEEP_TARGET_MIN if sizes.sweep_budget == "paper" and len(children) == 45 else None
     return [

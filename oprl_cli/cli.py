@@ -468,10 +468,10 @@ from oprl_cli import cli_results  # noqa: E402, F401  (registers runs, table, ex
 def main() -> None:
     """Console entry point: usage errors become one line on stderr with exit code 2; an engine that fails
     to start or a store failing mid-command one line with exit code 1."""
-    try:
-        code = app(standalone_mode=False)
+    try:  # prog_name: the usage line says `oprl` however the process was started (python -m, a test)
+        code = app(standalone_mode=False, prog_name="oprl")
     except NoArgsIsHelpError:
-        app(["--help"], standalone_mode=False)
+        app(["--help"], standalone_mode=False, prog_name="oprl")
         sys.exit(0)
     except UsageError as exc:
         message = exc.format_message().replace("Value error, ", "")  # Typer's wording for a Literal choice

@@ -59,7 +59,27 @@ def make_env(cfg: RunConfig, render_mode: str | None = None) -> gym.Env:
 @functools.lru_cache(maxsize=32)
 def probe(env: str) -> EnvInfo:
     """Build `env` once with default settings and read its spaces (ConfigError when it cannot be built)."""
-    built = make_checked(RunConfig(env=env))
+    return built_info(RunConfig(env=env))
+
+
+def built_info(cfg: RunConfig) -> EnvInfo:
+    """The EnvInfo of `cfg.env` built with `cfg`'s constructor settings: built once per process for the same
+    env and settings (make_checked's ConfigError or EnvStartError otherwise, raised again on every call)."""
+    try:
+        settings = getattr(cfg, settings_field(cfg.env))
+    except KeyError:  # an unknown env name: make_checked reports it (EnvStartError), as it did before the cache
+        settings = None
+    return _built_info(cfg.env, settings)
+
+
+# Memoised because every check_config built the env, for Doom an engine start each time. Measured on 2 busy
+# CPUs: expand("doom", "quick") made 42 builds (9-14 s of 11-16 s), `oprl table --env doom` on an empty store
+# 168 (41-55 s of 68-88 s); all share one Doom setting: now 1 build, 2.1 s and 26-33 s in all. Keyed by the
+# env name and its frozen, hashable settings (Doom's nests a frozen Scenario); lru_cache does not cache a raise.
+@functools.lru_cache(maxsize=16)
+def _built_info(env: str, settings: Any) -> EnvInfo:
+    cfg = RunConfig(env=env) if settings is None else RunConfig(env=env, **{settings_field(env): settings})
+    built = make_checked(cfg)
     info = env_info(built)
     built.close()
     return info
@@ -100,10 +120,9 @@ def make_checked(cfg: RunConfig) -> gym.Env:
 
 
 def check_config(cfg: RunConfig) -> EnvInfo:
-    """Checks that need the environment itself: it builds, and fixed weights match its objectives."""
-    env = make_checked(cfg)
-    info = env_info(env)
-    env.close()
+    """Checks that need the environment itself: it builds (once per env and settings: built_info), and fixed
+    weights match its objectives."""
+    info = built_info(cfg)
     if not isinstance(info.action_space, gym.spaces.Discrete):
         raise ConfigError(
             f"env {cfg.env!r} has a {type(info.action_space).__name__} action space {info.action_space}; oprl's "

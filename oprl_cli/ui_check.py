@@ -6,7 +6,7 @@ prints in a real headless Chromium, and read what the page shows.
 (`make browser-check` runs it on the store `make run` made.) It passes when the rendered runs view holds
 the newest sweep run and its children by name, with the greedy evaluation of the env's main objective
 as a column; it prints what it found, writes the screenshot, and exits 1 otherwise. Needs Debian's
-`chromium` (`apt-get install chromium`); tests/test_ui_check.py skips, saying so, where it is missing.
+`chromium` (`apt-get install chromium`); tests/slow/test_ui_check.py skips, saying so, where it is missing.
 """
 
 from __future__ import annotations

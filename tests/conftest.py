@@ -1,16 +1,36 @@
-"""Shared fixtures: tiny configurations of the real components."""
+"""Shared fixtures and helpers: tiny configurations of the real components, the CLI as a user meets it,
+MLflow stores. The tiers (tests/README.md): everything under tests/slow/ is marked `slow` here."""
 
+from __future__ import annotations
+
+import contextlib
+import io
 import os
+import shutil
+import signal
 import subprocess
 import sys
+import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import tomli_w
 
 from oprl_cli.experiments import resolve
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = ROOT / "experiments.toml"
+SLOW = Path(__file__).resolve().parent / "slow"
+
+
+def pytest_collection_modifyitems(config, items):
+    """The slow tier is a folder: every test under tests/slow/ carries the `slow` marker (`make test` runs
+    `-m "not slow"`, `make test-slow` runs `-m slow`)."""
+    for item in items:
+        if SLOW in Path(item.path).parents:
+            item.add_marker(pytest.mark.slow)
+
 
 # A 3x3 game whose optimum (3 deliveries, found by the DP solver) needs no charging.
 TINY_GAME = {
@@ -36,17 +56,136 @@ def tiny(**overrides):
     return resolve("delivery", "quick", {**base, **overrides}, EXPERIMENTS)
 
 
+TINY_DEFAULTS = {
+    "delivery.size": 3,
+    "delivery.station": [0, 2],
+    "delivery.packages": [[2, 2], [0, 0], [2, 0]],
+    "delivery.capacity": 30,
+    "delivery.charge_amount": 30,
+    "delivery.max_ticks": 30,
+    "dqn.learning_starts": 100,
+    "log_interval": 200,
+    "scheme.oprl.capacity": 12,
+    "scheme.oprl.retain": 6,
+    "scheme.oprl.weight_updates": 10,
+}
+
+
+def tiny_experiments(path, seeds=(0,), steps=500, extra_grids=None):
+    """The real experiments.toml grids on the tiny game with a `tiny` budget, written to `path`."""
+    data = tomllib.loads(EXPERIMENTS.read_text())
+    data["delivery"]["seeds"] = list(seeds)
+    data["delivery"]["defaults"] = TINY_DEFAULTS
+    data["delivery"]["budgets"]["tiny"] = {"total_steps": steps}
+    data["delivery"]["grids"].update(extra_grids or {})
+    path.write_text(tomli_w.dumps(data))
+    return path
+
+
+# --- MLflow stores -------------------------------------------------------------------------------------------
+
+
+def store_uri(folder: Path) -> str:
+    """The tracking URI of a local SQLite store in `folder` (as `oprl` makes one under ./mlruns/)."""
+    return f"sqlite:///{folder / 'mlflow.db'}"
+
+
+@pytest.fixture(scope="session")
+def migrated_store(tmp_path_factory) -> Path:
+    """An empty SQLite store with MLflow's schema migrations done, made once per session (per xdist worker):
+    a new store pays ~5.6 s of migrations, a copy of this one ~0.1 s (MLflow's own suite does the same)."""
+    from oprl_cli.tracking import Tracker
+
+    folder = tmp_path_factory.mktemp("migrated-store")
+    Tracker(store_uri(folder))
+    return folder / "mlflow.db"
+
+
 @pytest.fixture
-def store(tmp_path, monkeypatch):
-    """A fresh local SQLite MLflow store; returns its tracking URI."""
+def store(tmp_path, monkeypatch, migrated_store):
+    """A local SQLite MLflow store of this test, already migrated (a copy of `migrated_store`), under
+    tmp_path/mlruns/; its tracking URI. A test that asserts that nothing was written, or that races
+    processes on a new store, makes its own URI with `fresh_store` instead."""
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    return f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    folder = tmp_path / "mlruns"
+    folder.mkdir()
+    shutil.copyfile(migrated_store, folder / "mlflow.db")
+    return store_uri(folder)
 
 
-def oprl_cli(*args, env=None, timeout=120):
-    """The real `oprl` entry point in a subprocess (exit code, stdout and stderr as a user sees them);
-    `env` overrides this process's environment (a None value unsets the variable)."""
-    return subprocess.run(
+@pytest.fixture
+def fresh_store(tmp_path, monkeypatch):
+    """The URI of a store that does not exist yet (tmp_path/mlruns/ is absent until something creates it)."""
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    return store_uri(tmp_path / "mlruns")
+
+
+# --- the command line ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Ran:
+    """What a user sees of one `oprl` command: its exit code, stdout and stderr."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+    @property
+    def output(self) -> str:
+        """Both streams, for an assertion's message."""
+        return self.stdout + self.stderr
+
+
+@contextlib.contextmanager
+def _environment(overrides: dict[str, str | None] | None):
+    """os.environ with `overrides` applied (None unsets a variable), restored afterwards."""
+    saved = dict(os.environ)
+    try:
+        for key, value in (overrides or {}).items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def oprl(*args: str, env: dict[str, str | None] | None = None) -> Ran:
+    """`oprl ARGS` in this process, through the console entry point itself (`oprl_cli.cli.main`: its
+    one-line errors and exit codes, sys.argv as the command line a run records); `env` overrides the
+    environment for the command (a None value unsets a variable). What a command changes of the process
+    (signal handlers, torch's threads, the environment) is put back afterwards."""
+    import torch
+
+    from oprl_cli.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    threads, argv = torch.get_num_threads(), sys.argv
+    code: int | str | None = 0
+    try:
+        sys.argv = ["oprl", *args]
+        with _environment(env), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                main()
+            except SystemExit as exc:
+                code = exc.code
+    finally:
+        sys.argv = argv
+        torch.set_num_threads(threads)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    returncode = code if isinstance(code, int) else (0 if code is None else 1)
+    return Ran(returncode, out.getvalue(), err.getvalue())
+
+
+def oprl_process(*args: str, env: dict[str, str | None] | None = None, timeout: float = 120) -> Ran:
+    """The real `oprl` entry point in a subprocess, for tests where the process boundary is the point
+    (signals, kill -9, a missing optional package, the console script); `env` as for `oprl`."""
+    proc = subprocess.run(
         [sys.executable, "-c", "from oprl_cli.cli import main; main()", *args],
         capture_output=True,
         text=True,
@@ -54,6 +193,16 @@ def oprl_cli(*args, env=None, timeout=120):
         env={k: v for k, v in {**os.environ, **(env or {})}.items() if v is not None},
         timeout=timeout,
     )
+    return Ran(proc.returncode, proc.stdout, proc.stderr)
+
+
+def one_line_error(result: Ran, code: int = 2) -> str:
+    """The single stderr line of a refused command (exit `code`, no traceback, nothing else said); the line."""
+    assert result.returncode == code, (result.returncode, result.stderr, result.stdout)
+    assert "Traceback" not in result.stderr + result.stdout, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    return lines[0]
 
 
 def flat(text: str) -> str:

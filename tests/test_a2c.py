@@ -1,5 +1,5 @@
-"""A2C (Sec. VI-C.1) through the one trainer: n-step returns, truncation bootstrap, learnability, determinism,
-and the pinned env workers."""
+"""A2C (Sec. VI-C.1) through the one trainer: n-step returns, truncation bootstrap, determinism, and the
+pinned env workers; learnability is in tests/slow/test_learnability.py."""
 
 import numpy as np
 import pytest
@@ -59,13 +59,6 @@ def test_truncation_bootstraps_from_the_true_final_observation():
     venv.close()
 
 
-def test_a2c_learns_the_tiny_game():
-    cfg = tiny_a2c(total_steps=40_000, gamma=0.9, **{"a2c.learning_rate": 2e-3})
-    result = train(cfg)
-    # the DP optimum is 3 deliveries; a uniform random policy makes ~0.3
-    assert result.evaluation.metrics["eval/deliveries"] >= 2
-
-
 def test_a2c_same_seed_same_result():
     a, b = train(tiny_a2c(seed=3, total_steps=800)), train(tiny_a2c(seed=3, total_steps=800))
     for va, vb in zip(
@@ -106,34 +99,3 @@ def test_worker_processes_give_the_same_steps_as_one_process(env):
     assert all(_equal(x, y) for x, y in zip(sync, procs, strict=True))
     ended = sum(int(s[2].sum() + s[3].sum()) for s in sync[1:])
     assert ended > 0  # autoreset and final_obs were exercised
-
-
-def test_doom_a2c_with_oprl_trains_through_the_same_loop():
-    cfg = resolve(
-        "doom",
-        "quick",
-        {
-            "scheme.name": "oprl",
-            "total_steps": 1600,
-            "n_envs": 4,
-            "env_workers": 2,
-            "a2c.n_steps": 5,
-            "eval_episodes": 1,
-            "scheme.oprl.capacity": 4,
-            "scheme.oprl.retain": 2,
-            "scheme.oprl.weight_updates": 5,
-            "doom.scenario.episode_steps": 100,
-        },
-        EXPERIMENTS,
-    )
-    logged = []
-    result = train(cfg, lambda metrics, step: logged.append(metrics))
-    keys = {k for m in logged for k in m}
-    assert {"train/policy_loss", "train/value_loss", "rollout/kills", "balancer/pair_accuracy", "perf/sps"} <= keys
-    shares = next(m for m in logged if "perf/share_env" in m)
-    assert sum(v for k, v in shares.items() if k.startswith("perf/share_")) == pytest.approx(1.0)
-    assert result.env_steps == 1600 and result.episodes >= 16  # 100-step episodes
-    trace = result.evaluation.trace
-    assert {"health", "ammo", "w_kills", "w_clips", "w_medkits"} <= set(trace.columns)
-    w = trace[["w_kills", "w_clips", "w_medkits"]].to_numpy()
-    assert np.allclose(w.sum(axis=1), 1.0, atol=1e-5)  # softmax weights (eq. (4))

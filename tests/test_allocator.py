@@ -43,9 +43,9 @@ def test_freed_tensors_come_back_from_the_heap_without_page_faults():
     default, fixed = _faults("default"), _faults("fixed")
     assert fixed["fixed"], "keep_freed_memory() did not take on this glibc"
     # default: each update's activations and gradients come back as fresh pages (~100 faults an update
-    # here, 50 updates); fixed: the heap's pages again (a few faults an update)
-    assert default["faults"] > 50 * 20, default
-    assert fixed["faults"] < default["faults"] / 5, (default, fixed)
+    # measured here, 50 updates); fixed: the heap's pages again (a few faults an update). How many pages
+    # a fault brings depends on glibc and the kernel: the two processes are compared with each other.
+    assert fixed["faults"] * 5 < default["faults"], (default, fixed)
 
 
 def test_a_population_process_fixes_the_allocator():

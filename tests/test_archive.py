@@ -1,46 +1,18 @@
-"""Committed tables rebuild from the committed archives alone, byte for byte; bad archives are one-line errors.
-
-The round trip from a live store (export, then the same tables from the archive) is in test_tables.py,
-on the store its tiny sweep made."""
+"""The compact archive (oprl_cli/archive.py): downsampling, what an export keeps, bad archives as one-line
+errors. Every committed archive rebuilding its committed tables is in the slow tier
+(tests/slow/test_committed_archives.py); the round trip from a live store (export, then the same tables
+from the archive) is in test_tables.py, on the store its tiny sweep made."""
 
 import gzip
-import re
 
 import pytest
-from conftest import ROOT, flat, oprl_cli
+from conftest import ROOT, flat, one_line_error, oprl
 
 from oprl_cli.archive import KEEP_LAST, MAX_POINTS, MAX_POLICY_BYTES, Archive, downsample, export
 from oprl_cli.runner import experiment_name
 from oprl_cli.tracking import Tracker
 
 COMMITTED = sorted(ROOT.glob("results/**/runs*.json.gz"))
-
-
-def test_a_committed_archive_exists():
-    assert COMMITTED, "no committed archive under results/: `oprl export` the store behind a committed table"
-
-
-@pytest.mark.parametrize("archive", COMMITTED, ids=lambda p: str(p.relative_to(ROOT)))
-def test_every_committed_archive_rebuilds_its_committed_tables_byte_for_byte(archive, tmp_path):
-    rel = archive.relative_to(ROOT)
-    committed_out = rel.parent.parent  # tables sit beside their archive: <out>/<env folder>/
-    # the seeds a `--seeds N` sweep ran, as the committed README's Regenerate line names them
-    seeds = re.search(
-        r"^Regenerate: `oprl table [^`]*?--seeds (\d+)", (ROOT / rel.parent / "README.md").read_text(), re.M
-    )
-    flags = ["--seeds", seeds.group(1)] if seeds else []
-    result = oprl_cli("table", "--archive", str(rel), *flags, "--out", str(tmp_path), timeout=600)
-    assert result.returncode == 0, result.stderr
-    written = sorted((tmp_path / rel.parent.name).glob("*.md"))
-    assert {p.name for p in written} >= {"README.md"} and len(written) >= 2
-    for path in written:
-        committed = ROOT / rel.parent / path.name
-        assert committed.exists(), f"{committed} is not committed"
-        text = path.read_text().replace(f"--out {tmp_path} ", f"--out {committed_out} ")
-        assert text == committed.read_text(), (
-            f"{committed} differs from what its archive rebuilds; regenerate it: "
-            f"oprl table --archive {rel} {' '.join(flags)} --out {committed_out}"
-        )
 
 
 def test_downsampling_keeps_the_ends_the_extremes_and_a_bounded_count():
@@ -70,17 +42,14 @@ def test_bad_archives_and_sources_are_one_line_errors(tmp_path):
         (["--archive", str(COMMITTED[0]), "--tracking-uri", "sqlite:///x.db"], "give one source of runs"),
     ]
     for args, message in cases:
-        result = oprl_cli("table", *args, "--out", str(tmp_path / "out"))
-        assert result.returncode == 2, (args, result.stderr)
-        assert message in flat(result.stderr) and "Traceback" not in result.stderr
-        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+        assert message in flat(one_line_error(oprl("table", *args, "--out", str(tmp_path / "out")))), args
     assert not (tmp_path / "out").exists()
 
 
 def test_exporting_an_empty_store_says_so_and_writes_nothing(tmp_path, store):
     out = tmp_path / "runs.json.gz"
-    result = oprl_cli("export", "--budget", "paper", "--out", str(out), "--tracking-uri", store)
-    assert result.returncode == 2 and "no FINISHED run of delivery at budget 'paper'" in flat(result.stderr)
+    line = one_line_error(oprl("export", "--budget", "paper", "--out", str(out), "--tracking-uri", store))
+    assert "no FINISHED run of delivery at budget 'paper'" in flat(line)
     assert not out.exists() and not any(p.name.startswith(".") for p in tmp_path.iterdir() if p.is_file())
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import flat, oprl_cli
+from conftest import flat, one_line_error, oprl
 from gymnasium import spaces
 
 from oprl_cli.balance import Trajectory, make_scheme
@@ -321,8 +321,8 @@ def test_probe_refits_a_saved_buffer_under_each_clause(tmp_path):
     # the command: a refit setting by --set, one clause setting by --only, the command line in the file
     out = tmp_path / "clauses.md"
     args = ("clauses", str(tmp_path / "buffer.npz"), "--seeds", "1", "--out", str(out))
-    done = oprl_cli(*args, "--set", "scheme.oprl.weight_updates=50", "--only", "pareto-only")
-    assert done.returncode == 0, done.stderr
+    done = oprl(*args, "--set", "scheme.oprl.weight_updates=50", "--only", "pareto-only")
+    assert done.returncode == 0, done.output
     text = out.read_text()
     assert "--env delivery --seeds 1 --set scheme.oprl.weight_updates=50 --only pareto-only`" in text
     assert "| pareto-only |" in text and "| op-pareto |" not in text and "| absolute |" not in text
@@ -331,6 +331,4 @@ def test_probe_refits_a_saved_buffer_under_each_clause(tmp_path):
         (("--set", "scheme.oprl.weight_updates=0"), "scheme.oprl.weight_updates"),
         (("--only", "both"), "--only both: not a clause setting; allowed: op-pareto, absolute, pareto-only"),
     ):
-        refused = oprl_cli(*args, *bad)
-        assert refused.returncode == 2 and message in flat(refused.stderr), refused.stderr
-        assert len(refused.stderr.strip().splitlines()) == 1 and "Traceback" not in refused.stderr
+        assert message in flat(one_line_error(oprl(*args, *bad)))

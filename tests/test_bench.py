@@ -1,57 +1,21 @@
-"""`oprl bench` end to end on its cheapest section, with a real store (figures printed, not asserted)."""
-
-import json
+"""`oprl bench`'s pieces that need no timing: the fitted growth exponent on planted timings, an unknown
+section. The bench end to end (its cheapest section into a real store, the whole-sweep section) is in the
+slow tier: tests/slow/test_bench_runs.py."""
 
 import pytest
-from conftest import oprl_cli
-from mlflow.tracking import MlflowClient
+from conftest import one_line_error, oprl
 
-from oprl_cli.bench_base import Sizes
+from oprl_cli.bench import growth_exponent
 
 
-def test_bench_writes_json_markdown_and_an_mlflow_run(tmp_path, store):
-    out = tmp_path / "bench"
-    result = oprl_cli("bench", "--quick", "--only", "balancer", "--out", str(out), "--tracking-uri", store, timeout=300)
-    assert result.returncode == 0, result.stderr
-    data = json.loads((out / "bench.json").read_text())
-    names = [f["figure"] for f in data["figures"]]
-    assert [n for n in names if n.startswith("OP-Pareto ranking, M = ")] == [
-        f"OP-Pareto ranking, M = {m}" for m in (100, 300, 1000, 3000)
-    ]
-    for figure in data["figures"]:  # measured: the quick sizes' repeats (a fitted exponent: one value)
-        assert figure["repeats"] == (1 if "fitted" in figure["figure"] else Sizes.quick().repeats), figure
-    exponent = next(f for f in data["figures"] if f["figure"].startswith("OP-Pareto ranking: fitted growth"))
-    assert 1.0 < exponent["median"] < 3.0  # all pairs: about M^2, whatever the machine's speed
-    assert (
-        "## balancer" in (out / "README.md").read_text()
-        and "Regenerate: `oprl bench --quick" in (out / "README.md").read_text()
+def test_the_growth_exponent_of_planted_timings_is_their_power():
+    sizes = [100, 300, 1000, 3000]
+    assert growth_exponent(sizes, [2e-7 * m**2 for m in sizes]) == pytest.approx(2.0)
+    assert growth_exponent(sizes, [5e-3 * m for m in sizes]) == pytest.approx(1.0)
+    assert growth_exponent(sizes, [0.25] * 4) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_bench_refuses_an_unknown_section(fresh_store):
+    assert one_line_error(oprl("bench", "--only", "gpu", "--tracking-uri", fresh_store)) == (
+        "error: --only 'gpu': unknown section; allowed: delivery, population, doom, balancer, tracking, memory, sweep"
     )
-    client = MlflowClient(store)
-    (run,) = client.search_runs([client.get_experiment_by_name("oprl-bench").experiment_id])
-    assert run.info.status == "FINISHED"
-    m300 = next(f for f in data["figures"] if f["figure"] == "OP-Pareto ranking, M = 300")
-    assert run.data.metrics["bench/balancer/OP_Pareto_ranking_M_300"] == pytest.approx(
-        m300["median"], rel=1e-3, abs=1e-4
-    )
-    assert {"bench.json", "README.md"} <= {a.path for a in client.list_artifacts(run.info.run_id)}
-
-
-def test_bench_refuses_an_unknown_section(tmp_path, store):
-    result = oprl_cli("bench", "--only", "gpu", "--tracking-uri", store)
-    assert result.returncode == 2
-    assert (
-        result.stderr.strip()
-        == "error: --only 'gpu': unknown section; allowed: delivery, population, doom, balancer, tracking, memory, sweep"
-    )
-
-
-def test_bench_times_a_whole_sweep_as_oprl_compare_runs_it(tmp_path, store):
-    """The sweep section at its quick size (2 quick-budget children): a real `oprl compare` into a fresh
-    store, timed once; only a figure of the 45 paper children carries issue 17's 25-min target."""
-    from oprl_cli.bench_population import bench_sweep
-
-    figures = bench_sweep(Sizes.quick())
-    wall, rate = figures
-    assert wall.unit == "min" and len(wall.values) == 1 and wall.values[0] > 0 and wall.limit_value is None
-    assert "2 children, quick budget" in wall.notes
-    assert rate.median == pytest.approx(2 * 20_000 / (wall.values[0] * 60), rel=1e-6)

@@ -1,18 +1,16 @@
 """The CLI end to end on tiny budgets, asserting what the MLflow store holds afterwards."""
 
+import os
 import re
-import tomllib
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
-import tomli_w
-from conftest import EXPERIMENTS, TINY_GAME, oprl_cli
+from conftest import EXPERIMENTS, TINY_GAME, one_line_error, oprl
 from mlflow.tracking import MlflowClient
-from typer.testing import CliRunner
-
-from oprl_cli.cli import app
-from oprl_cli.config import parse_set
 
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 TINY_SETS = [f"{k}={v}".replace(" ", "") for k, v in TINY_GAME.items()] + [
@@ -32,6 +30,12 @@ def train_args(store, *extra):
     return args
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def runs(store):
     client = MlflowClient(store)
     exp = client.get_experiment_by_name("oprl-delivery")
@@ -39,9 +43,9 @@ def runs(store):
 
 
 def test_help_lists_commands():
-    result = CliRunner().invoke(app, ["--help"])
-    text = ANSI.sub("", result.output)
-    assert result.exit_code == 0 and "train" in text and "eval" in text
+    result = oprl("--help")
+    text = ANSI.sub("", result.stdout)
+    assert result.returncode == 0 and "train" in text and "eval" in text
 
 
 @pytest.mark.parametrize(
@@ -57,29 +61,29 @@ def test_help_lists_commands():
     ],
 )
 def test_help_lists_choices_defaults_and_an_example(command, shown):
-    result = CliRunner().invoke(app, [*command, "--help"], env={"COLUMNS": "200"})
-    text = " ".join(ANSI.sub("", result.output).replace("│", " ").split())
-    assert result.exit_code == 0
+    result = oprl(*command, "--help", env={"COLUMNS": "200"})
+    text = " ".join(ANSI.sub("", result.stdout).replace("│", " ").split())
+    assert result.returncode == 0
     for needle in shown:
         assert needle in text, (needle, text)
 
 
 def test_train_oprl_records_everything_in_mlflow(store):
-    result = CliRunner().invoke(app, train_args(store, "--scheme", "oprl", "--seed", "1"))
-    assert result.exit_code == 0, result.output
-    assert f"mlflow ui --backend-store-uri {store}" in result.output
+    result = oprl(*train_args(store, "--scheme", "oprl", "--seed", "1"))
+    assert result.returncode == 0, result.output
+    assert f"mlflow ui --backend-store-uri {store}" in result.stdout
     client = MlflowClient(store)
     exp = client.get_experiment_by_name("oprl-delivery")
     link = f"http://127.0.0.1:5000/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning"
-    assert link in " ".join(result.output.split())  # the runs view, not MLflow 3's GenAI pages
+    assert link in " ".join(result.stdout.split())  # the runs view, not MLflow 3's GenAI pages
     assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
     assert (
         "charging & delivery" in exp.tags["mlflow.note.content"]
         and "oprl table --env delivery" in exp.tags["mlflow.note.content"]
     )
     # not a terminal: plain progress lines (at most one per tenth of the budget), the last at 100%
-    lines = [line for line in result.output.splitlines() if line.startswith("delivery__oprl__M20-K10__s1: ")]
-    assert 1 <= len(lines) <= 10 and "2,500/2,500 env steps (100%)" in lines[-1], result.output
+    lines = [line for line in result.stdout.splitlines() if line.startswith("delivery__oprl__M20-K10__s1: ")]
+    assert 1 <= len(lines) <= 10 and "2,500/2,500 env steps (100%)" in lines[-1], result.stdout
     assert all("env steps/s" in line and "deliveries" in line for line in lines)
     client, found = runs(store)
     assert len(found) == 1
@@ -121,15 +125,19 @@ def test_train_oprl_records_everything_in_mlflow(store):
 
 
 def test_eval_reloads_the_policy_and_logs_to_the_same_run(store):
-    assert CliRunner().invoke(app, train_args(store, "--scheme", "dynamic", "--delta", "5")).exit_code == 0
+    assert oprl(*train_args(store, "--scheme", "dynamic", "--delta", "5")).returncode == 0
     client, (run,) = runs(store)
-    result = CliRunner().invoke(app, ["eval", run.info.run_id, "--episodes", "2", "--tracking-uri", store])
-    assert result.exit_code == 0, result.output
+    result = oprl("eval", run.info.run_id, "--episodes", "2", "--tracking-uri", store)
+    assert result.returncode == 0, result.output
     history = client.get_metric_history(run.info.run_id, "eval/deliveries")
     assert len(history) == 2 and history[0].value == history[1].value  # deterministic game, same policy
     assert "eval/trace_2ep.csv" in {a.path for a in client.list_artifacts(run.info.run_id, "eval")}
 
 
+# Each error text is asserted once, at the lowest level that makes it (test_config.py: settings,
+# test_sweep.py: grids and experiments files, test_doom.py: the scenario). Here: the texts only the command
+# line makes (Typer's choices, option parsing, the commands' own checks), and the mapping of a library
+# error to one line once per kind (ConfigError from settings, from the env's own check, from an --only).
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
@@ -138,38 +146,20 @@ def test_eval_reloads_the_policy_and_logs_to_the_same_run(store):
             ["--scheme", "magic"],
             "Invalid value for '--scheme': 'magic' is not one of 'main', 'fixed', 'dynamic', 'oprl'",
         ),
-        (["--scheme", "fixed", "--weights", "0.2,0.3,0.5"], "got 3 weights"),
         (["--scheme", "fixed", "--weights", "0.2,abc"], "--weights '0.2,abc': expected comma-separated numbers"),
-        (["--set", "total_steps"], "expected path=value"),
         (["--set", "total_steps=0"], "total_steps: must be >= 1, got 0"),
-        (["--set", "total_steps=-10"], "total_steps: must be >= 1, got -10"),
-        (["--scheme", "oprl", "--set", "scheme.oprl.retain=500"], "K must be < M"),
-        (["--set", "dqn.batch_sise=3"], "did you mean 'dqn.batch_size'"),
         (["--gamma", "abc"], "Invalid value for '--gamma'"),
-        (["--budget", "huge"], "unknown budget 'huge'"),
         (["--env", "doom", "--scheme", "dynamic", "--rule", "eq10"], "eq10 reads the feature(s) battery"),
         (["--env", "doom", "--scheme", "dynamic", "--rule", "eq13"], "'eq13' is not one of 'eq10', 'eq11', 'eq12'"),
         (
             ["--scheme", "dynamic", "--rule", "eq10", "--delta", "1e400"],
             "scheme.delta: must be a finite number, got inf",
         ),
-        (["--gamma", "inf"], "gamma: must be a finite number, got inf"),
-        (["--set", "gamma=nan"], "gamma: must be a finite number, got nan"),
-        (["--scheme", "fixed", "--weights", "0.5,inf"], "scheme.weights[1]: must be a finite number, got inf"),
-        (["--env", "doom", "--set", "learner=dqn"], "dqn needs a flat vector observation"),
-        (["--env", "doom", "--set", "doom.scenario.max_ammo=0"], "max_ammo must be >= 1, got 0"),
-        (["--env", "doom", "--set", "doom.scenario.acid_dmg=1"], "did you mean 'doom.scenario.acid_damage'"),
-        (["--env", "doom", "--set", "env_workers=99"], "env_workers: must be in 0..n_envs (16), got 99"),
-        (["--env", "doom", "--set", "a2c.cnn=resnet"], "unknown cnn 'resnet'; allowed: small, nature"),
     ],
 )
-def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, args, needle):
-    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
-    proc = oprl_cli("train", "--tracking-uri", store, *args)
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
-    assert "Traceback" not in proc.stderr + proc.stdout
+def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, fresh_store, args, needle):
+    line = one_line_error(oprl("train", "--tracking-uri", fresh_store, *args))
+    assert needle in line, line
     assert not (tmp_path / "mlruns").exists()  # no store, so no run
 
 
@@ -179,38 +169,69 @@ def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, args, need
         (["compare", "everything"], "'everything' is not one of 'baselines', 'ablation'"),
         (["compare", "baselines", "--backend", "slurm"], "'slurm' is not one of 'local', 'ray'"),
         (["compare", "baselines", "--workers", "0"], "--workers 0: must be >= 1"),
-        (["compare", "baselines", "--only", "nope"], "--only 'nope': unknown grid for env 'delivery'"),
         (
             ["compare", "baselines", "--only", "main:gamma0.5"],
             "--only 'main:gamma0.5': grid 'main' has no setting 'gamma0.5'; allowed: gamma0.9, gamma0.95, gamma0.99",
         ),
         (["compare", "baselines", "--seeds", "0"], "--seeds 0: must be >= 1"),
-        (["compare", "baselines", "--budget", "huge"], "unknown budget 'huge'"),
         (["table", "--env", "mars"], "unknown env 'mars' for tables"),
         (["table", "--format", "docx"], "'docx' is not one of 'markdown', 'csv', 'latex'"),
     ],
 )
-def test_sweep_and_table_bad_input_is_one_line(tmp_path, args, needle):
-    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
-    proc = oprl_cli(*args, "--tracking-uri", store)
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr
+def test_sweep_and_table_bad_input_is_one_line(tmp_path, fresh_store, args, needle):
+    assert needle in one_line_error(oprl(*args, "--tracking-uri", fresh_store))
+    assert not (tmp_path / "mlruns").exists()
+
+
+def test_the_console_script_says_what_the_in_process_cli_says():
+    """The tests run the CLI in this process (conftest.oprl); the installed `oprl` script is the same entry
+    point: for a usage error, a refused setting and help, the same exit code and the same output."""
+    script = str(Path(sys.executable).parent / "oprl")
+    cases = (["train", "--scheme", "magic"], ["train", "--set", "total_steps=0", "--tracking-uri", "sqlite:////x/y"],
+             ["compare", "--help"])  # fmt: skip
+    for args in cases:
+        proc = subprocess.run([script, *args], capture_output=True, text=True, timeout=120, env={
+            **os.environ, "COLUMNS": "100"})  # fmt: skip
+        here = oprl(*args, env={"COLUMNS": "100"})
+        assert (proc.returncode, proc.stderr, proc.stdout) == (here.returncode, here.stderr, here.stdout), args
+    assert proc.returncode == 0 and "Examples:" in proc.stdout
+
+
+def test_an_unreachable_tracking_server_is_one_line_from_the_health_check(tmp_path):
+    """The line is check_server's (a refused GET /health), not MLflow's client giving up after its
+    retries: that text is the evidence of the fast path."""
+    dead = f"http://127.0.0.1:{free_port()}"
+    for args in (["table"], ["runs"], ["train", "--set", "total_steps=100"], ["eval", "abc"]):
+        out = ["--out", str(tmp_path)] if args == ["table"] else []
+        line = one_line_error(oprl(*args, *out, "--tracking-uri", dead))
+        assert line == (
+            f"error: tracking server {dead} is unreachable ([Errno 111] Connection refused); "
+            "start it or fix --tracking-uri"
+        ), args
+    assert not list(tmp_path.iterdir())
+
+
+def test_ray_refuses_a_local_store_for_a_remote_cluster(fresh_store):
+    pytest.importorskip("ray", reason="Ray is not installed (the ray extra: pip install -e '.[ray]')")
+    line = one_line_error(
+        oprl("compare", "baselines", "--backend", "ray", "--ray-address", "203.0.113.7:6379", "--tracking-uri",
+             fresh_store)
+    )  # fmt: skip
+    assert "is on this machine's disk, which Ray workers on other machines cannot write" in line
+    assert "--tracking-uri http://HOST:5000" in line
 
 
 def test_eval_of_an_unknown_run_id_is_one_line(store):
-    CliRunner().invoke(app, train_args(store, "--set", "total_steps=300"))  # make the store exist
-    proc = oprl_cli("eval", "0123456789abcdef", "--tracking-uri", store)
-    assert proc.returncode == 2 and proc.stderr.strip().startswith("error: unknown run id '0123456789abcdef'")
-    assert "Traceback" not in proc.stderr
+    line = one_line_error(oprl("eval", "0123456789abcdef", "--tracking-uri", store))
+    assert line.startswith("error: unknown run id '0123456789abcdef'")
 
 
 def test_runs_lists_finished_runs_from_the_store(store, tmp_path):
     for seed in ("0", "1"):
-        assert CliRunner().invoke(app, train_args(store, "--seed", seed)).exit_code == 0
+        assert oprl(*train_args(store, "--seed", seed)).returncode == 0
     out = tmp_path / "runs.md"
-    result = CliRunner().invoke(app, ["runs", "--tracking-uri", store, "--out", str(out)])
-    assert result.exit_code == 0, result.output
+    result = oprl("runs", "--tracking-uri", store, "--out", str(out))
+    assert result.returncode == 0, result.output
     text = out.read_text()
     assert "delivery__main__gamma0.95__s0" in text and "delivery__main__gamma0.95__s1" in text
     client, found = runs(store)
@@ -218,67 +239,11 @@ def test_runs_lists_finished_runs_from_the_store(store, tmp_path):
     # the per-setting row aggregates the two seeds' greedy deliveries
     row = re.search(r"\| main\s+\| gamma0\.95\s+\|\s+2 \|\s+([\d.]+) \|", text)
     assert row and float(row.group(1)) == pytest.approx(sum(evals) / 2)
-    empty = CliRunner().invoke(app, ["runs", "--budget", "paper", "--tracking-uri", store])
-    assert empty.exit_code == 1
-
-
-DOOM_SETS = [
-    "total_steps=1200",
-    "n_envs=4",
-    "env_workers=2",
-    "a2c.n_steps=5",
-    "eval_episodes=1",
-    "doom.scenario.episode_steps=150",
-    "scheme.oprl.capacity=4",
-    "scheme.oprl.retain=2",
-    "scheme.oprl.weight_updates=5",
-]
-
-
-def test_doom_train_eval_record_and_table(store, tmp_path):
-    # DOOM_SETS as a budget of the real grids, so that the table finds the run as the oprl grid's seed 0
-    experiments = tmp_path / "experiments.toml"
-    data = tomllib.loads(EXPERIMENTS.read_text())
-    data["doom"]["budgets"]["tiny"] = dict(parse_set(item) for item in DOOM_SETS)
-    experiments.write_text(tomli_w.dumps(data))
-    args = ["train", "--env", "doom", "--scheme", "oprl", "--budget", "tiny", "--tracking-uri", store]
-    result = CliRunner().invoke(app, [*args, "--experiments", str(experiments)])
-    assert result.exit_code == 0, result.output
-    client = MlflowClient(store)
-    (run,) = client.search_runs([client.get_experiment_by_name("oprl-doom").experiment_id])
-    assert run.info.status == "FINISHED" and run.info.run_name == "doom__oprl__M4-K2__s0"
-    assert {"policy.pt", "weight_net.pt", "eval_trace.csv", "config.toml"} <= {
-        a.path for a in client.list_artifacts(run.info.run_id)
-    }
-    assert run.data.params["learner"] == "a2c" and run.data.params["scheme.oprl.capacity"] == "4"
-
-    result = CliRunner().invoke(app, ["eval", run.info.run_id, "--record", "--tracking-uri", store])
-    assert result.exit_code == 0, result.output
-    local = client.download_artifacts(run.info.run_id, "eval/episode.gif", str(tmp_path))
-    from PIL import Image
-
-    gif = Image.open(local)
-    assert gif.n_frames >= 2 and gif.size[0] == 480  # 160 px frames enlarged 3x, counters above
-
-    out = tmp_path / "results"
-    result = CliRunner().invoke(
-        app,
-        ["table", "--env", "doom", "--budget", "tiny", "--out", str(out), "--tracking-uri", store,
-         "--experiments", str(experiments)],
-    )  # fmt: skip
-    assert result.exit_code == 0, result.output
-    table3 = (out / "doom" / "table3.md").read_text()
-    assert "scripted reference agent" in table3 and "84" in table3  # the paper's OP-RL kills, beside ours
-    assert all((out / "doom" / name).exists() for name in ("fig8a.png", "fig8b.png", "fig10.png", "README.md"))
-    # OP-RL's weights per run, and its balancer diagnostics over training (issue 16, item 1)
-    weights = (out / "doom" / "weights.md").read_text()
-    row = re.search(r"\| M4-K2\s+\|\s+0 \|\s+(\d+) \|", weights)
-    assert row and "corr(health, w_kills)" in weights, weights
-    assert (out / "doom" / "balancer.png").exists()
+    empty = oprl("runs", "--budget", "paper", "--tracking-uri", store)
+    assert empty.returncode == 1
 
 
 def test_record_refuses_an_env_without_frames(store):
-    assert CliRunner().invoke(app, train_args(store, "--set", "total_steps=300")).exit_code == 0
+    assert oprl(*train_args(store, "--set", "total_steps=300")).returncode == 0
     _, (run,) = runs(store)
-    proc = oprl_cli("eval", run.info.run_id, "--record", "--tracking-uri", store)
-    assert proc.returncode == 2 and "cannot render frames" in proc.stderr and "Traceback" not in proc.stderr
+    assert "cannot render frames" in one_line_error(oprl("eval", run.info.run_id, "--record", "--tracking-uri", store))

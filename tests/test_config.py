@@ -78,6 +78,26 @@ def test_bad_values_are_named(overrides, message):
     assert "\n" not in str(exc.value)
 
 
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"env_workers": 99}, "env_workers: must be in 0..n_envs (16), got 99"),
+        ({"a2c.cnn": "resnet"}, "unknown cnn 'resnet'; allowed: small, nature"),
+        ({"learner": "dqn"}, "dqn needs a flat vector observation"),
+        ({"doom.scenario.acid_dmg": 1}, "did you mean 'doom.scenario.acid_damage'"),
+    ],
+)
+def test_bad_doom_values_are_named(overrides, message):
+    with pytest.raises(ConfigError) as exc:
+        resolve("doom", "quick", overrides, EXPERIMENTS)
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_non_finite_fixed_weight_is_named_by_its_index():
+    with pytest.raises(ConfigError, match=r"scheme.weights\[1\]: must be a finite number, got inf"):
+        resolve("delivery", "quick", {"scheme.name": "fixed", "scheme.weights": (0.5, float("inf"))}, EXPERIMENTS)
+
+
 def test_unknown_key_suggests_the_closest():
     with pytest.raises(ConfigError, match=r"unknown key 'dqn.batch_sise'; did you mean 'dqn.batch_size'\?"):
         parse_set("dqn.batch_sise=3")
@@ -130,6 +150,40 @@ def test_experiments_file_errors_name_the_file_and_line(tmp_path):
     bad.write_text("[delivery.budgets.quick]\ntotal_steps = 'many'\n")
     with pytest.raises(ConfigError, match="total_steps: expected int, got 'many'"):
         resolve("delivery", "quick", {}, bad)
+
+
+def _with(path, value):
+    """experiments.toml with one key set (path = list of table keys)."""
+
+    def edit(data):
+        table = data
+        for key in path[:-1]:
+            table = table.setdefault(key, {})
+        table[path[-1]] = value
+        return data
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("content", "needle", "where"),
+    [
+        ("[delivery.grids.main]\nscheme = 'main'\n[delivery.grids.main]\nscheme = 'oprl'\n", "TOML syntax error", "line 3"),
+        (_with(["delivery", "defaults", "gama"], 0.9), "unknown key 'gama'; did you mean 'gamma'?", "[delivery.defaults]"),
+        (_with(["delivery", "defaults", "gamma"], "high"), "gamma: expected float, got 'high'", "[delivery.defaults]"),
+        (_with(["delivery", "defaults", "gamma"], 1.5), "gamma: must be in (0, 1], got 1.5", "[delivery.defaults]"),
+    ],
+    ids=["a grid named twice", "unknown key", "wrong type", "out of range"],
+)  # fmt: skip
+def test_a_bad_experiments_file_names_the_file_and_the_place(tmp_path, content, needle, where):
+    """What every command reads first (`oprl train`, `compare`, `table`: the CLI's mapping of this error to
+    one line is checked once, in test_reliability.py)."""
+    bad = tmp_path / "experiments.toml"
+    bad.write_text(tomli_w.dumps(content(tomllib.loads(EXPERIMENTS.read_text()))) if callable(content) else content)
+    for read in (lambda: resolve("delivery", "quick", {}, bad), lambda: expand("delivery", "quick", experiments=bad)):
+        with pytest.raises(ConfigError) as exc:
+            read()
+        assert str(bad) in str(exc.value) and needle in str(exc.value) and where in str(exc.value), str(exc.value)
 
 
 def test_defaults_are_the_papers():

@@ -21,6 +21,9 @@ from envs.doom.scenario import Scenario, build, generate
 from envs.doom.scripted import ScriptedAgent, play, steer
 from oprl_cli.config import TICKING_ENVS
 
+# module fixtures: one worker builds them
+pytestmark = pytest.mark.xdist_group("doom")
+
 A = {name: i for i, name in enumerate(ACTION_NAMES)}
 # An empty, harmless arena for the item rules: no monsters, no acid.
 ARENA = Scenario(monsters=0, acid_damage=0)

@@ -1,4 +1,5 @@
-"""DQN: hand-computed TD targets (bootstrap on truncation, not termination) and learnability."""
+"""DQN: hand-computed TD targets (bootstrap on truncation, not termination), determinism; learnability is in
+tests/slow/test_learnability.py."""
 
 import numpy as np
 import pytest
@@ -64,20 +65,12 @@ def test_epsilon_decays_linearly_to_a_positive_floor():
     assert dqn.epsilon(0, 10**9) == pytest.approx(cfg.dqn.exploration_final_eps) and cfg.dqn.exploration_final_eps > 0
 
 
-def test_dqn_learns_the_tiny_game_to_its_dp_optimum():
-    cfg = tiny(total_steps=6000, gamma=0.9, **{"dqn.exploration_fraction": 0.5})
-    optimum, _ = make_env(cfg).unwrapped.solve_optimal()
-    assert optimum == 3
-    result = train(cfg)
-    assert result.evaluation.metrics["eval/deliveries"] == optimum
-
-
 def test_same_seed_same_result():
-    a, b = train(tiny(seed=3)), train(tiny(seed=3))
+    a, b = train(tiny(seed=3, total_steps=1200)), train(tiny(seed=3, total_steps=1200))  # 900 updates each
     assert a.evaluation.trace.equals(b.evaluation.trace)
     for (ka, va), (kb, vb) in zip(a.learner.q.state_dict().items(), b.learner.q.state_dict().items(), strict=True):
         assert ka == kb and torch.equal(va, vb)
-    c = train(tiny(seed=4))
+    c = train(tiny(seed=4, total_steps=1200))
     assert not all(
         torch.equal(x, y)
         for x, y in zip(a.learner.q.state_dict().values(), c.learner.q.state_dict().values(), strict=True)

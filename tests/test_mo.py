@@ -6,7 +6,7 @@ import mlflow
 import numpy as np
 import pytest
 import torch
-from conftest import flat, oprl_cli
+from conftest import flat, one_line_error, oprl, oprl_process
 from gymnasium import spaces
 
 from oprl_cli.config import ConfigError
@@ -55,11 +55,11 @@ def test_default_grid_of_an_env_without_a_table():
 
 def test_deep_sea_treasure_compare_and_table(store, tmp_path, experiments):
     """Every grid trains (treasure main, time penalty auxiliary), lands in MLflow, and tables with CIs."""
-    result = oprl_cli(
+    result = oprl(
         "compare", "baselines", "--env", DST, "--budget", "tiny", "--seeds", "1",
-        "--experiments", str(experiments), "--tracking-uri", store, timeout=300,
+        "--experiments", str(experiments), "--tracking-uri", store
     )  # fmt: skip
-    assert result.returncode == 0, result.stdout + result.stderr
+    assert result.returncode == 0, result.output
     assert "5 finished" in flat(result.stdout)
     mlflow.set_tracking_uri(store)
     runs = mlflow.search_runs(experiment_names=[f"oprl-{DST}"], filter_string="tags.scheme != ''")
@@ -73,11 +73,11 @@ def test_deep_sea_treasure_compare_and_table(store, tmp_path, experiments):
     assert oprl_run["metrics.balancer/iteration"] >= 1  # at least one WeightUpdate phase ran
 
     out = tmp_path / "results"
-    table = oprl_cli(
+    table = oprl(
         "table", "--env", DST, "--budget", "tiny", "--out", str(out),
         "--experiments", str(experiments), "--tracking-uri", store,
     )  # fmt: skip
-    assert table.returncode == 0, table.stdout + table.stderr
+    assert table.returncode == 0, table.output
     folder = out / "mo-deep-sea-treasure-v0"
     baselines = (folder / "baselines.md").read_text()
     assert "obj0 (main)" in baselines and "obj1" in baselines and "1/1" in baselines
@@ -88,11 +88,11 @@ def test_deep_sea_treasure_compare_and_table(store, tmp_path, experiments):
 
 def test_resource_gathering_with_gold_as_main(store, tmp_path, experiments):
     """--main 1 puts gold first; the run trains, evaluates, and its table goes to its own folder."""
-    result = oprl_cli(
+    result = oprl(
         "train", "--env", RG, "--main", "1", "--scheme", "oprl", "--budget", "tiny",
-        "--experiments", str(experiments), "--tracking-uri", store, timeout=200,
+        "--experiments", str(experiments), "--tracking-uri", store
     )  # fmt: skip
-    assert result.returncode == 0, result.stdout + result.stderr
+    assert result.returncode == 0, result.output
     mlflow.set_tracking_uri(store)
     run = mlflow.search_runs(experiment_names=[f"oprl-{RG}"]).iloc[0]
     assert run["status"] == "FINISHED" and run["params.mo.main"] == "1" and run["params.learner"] == "dqn"
@@ -101,11 +101,11 @@ def test_resource_gathering_with_gold_as_main(store, tmp_path, experiments):
     assert [c for c in trace if c.startswith("w_")] == ["w_obj1", "w_obj0", "w_obj2"]  # main first
 
     out = tmp_path / "results"
-    table = oprl_cli(
+    table = oprl(
         "table", "--env", RG, "--main", "1", "--budget", "tiny", "--out", str(out),
         "--experiments", str(experiments), "--tracking-uri", store,
     )  # fmt: skip
-    assert table.returncode == 0, table.stdout + table.stderr
+    assert table.returncode == 0, table.output
     folder = out / "mo-resource-gathering-v0-main-1"
     assert "obj1 (main)" in (folder / "baselines.md").read_text()
     assert "missing run" in (folder / "README.md").read_text()  # only the OP-RL seed 0 run was trained
@@ -123,22 +123,19 @@ def test_resource_gathering_with_gold_as_main(store, tmp_path, experiments):
         (["--env", "mo:"], "error: unknown env 'mo:'; allowed: delivery, doom, mo:<gymnasium id>"),
     ],
 )  # fmt: skip
-def test_bad_mo_input_is_one_line(store, args, needle):
-    result = oprl_cli("train", *args, "--tracking-uri", store)
-    assert result.returncode == 2, result.stdout + result.stderr
-    assert result.stderr.strip().splitlines() == [result.stderr.strip()] and result.stderr.startswith(needle)
-    assert "Traceback" not in result.stderr
+def test_bad_mo_input_is_one_line(fresh_store, args, needle):
+    assert one_line_error(oprl("train", *args, "--tracking-uri", fresh_store)).startswith(needle)
 
 
-def test_mo_gymnasium_missing_names_the_extra(store, tmp_path):
+def test_mo_gymnasium_missing_names_the_extra(fresh_store, tmp_path):
+    """A missing optional package: a process of its own (this one has MO-Gymnasium imported)."""
     shadow = tmp_path / "shadow" / "mo_gymnasium"
     shadow.mkdir(parents=True)
     (shadow / "__init__.py").write_text(
         "raise ModuleNotFoundError(\"No module named 'mo_gymnasium'\", name='mo_gymnasium')\n"
     )
-    result = oprl_cli("train", "--env", DST, "--tracking-uri", store, env={"PYTHONPATH": str(shadow.parent)})
-    assert result.returncode == 2
-    assert result.stderr.strip() == (
+    result = oprl_process("train", "--env", DST, "--tracking-uri", fresh_store, env={"PYTHONPATH": str(shadow.parent)})
+    assert one_line_error(result) == (
         f"error: env '{DST}' needs MO-Gymnasium, an optional extra: pip install -e '.[mo]' (or pip install mo-gymnasium)"
     )
 

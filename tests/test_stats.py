@@ -19,11 +19,36 @@ def test_probability_of_improvement_counts_ties_as_half():
     assert probability_of_improvement([5, 5], [5, 5]) == 0.5
 
 
-def test_bootstrap_interval_degenerate_cases_and_determinism():
+def test_bootstrap_interval_degenerate_cases():
     assert all(math.isnan(v) for v in bootstrap_ci([7.0]))
     assert bootstrap_ci([5.0, 5.0, 5.0]) == (5.0, 5.0)
-    assert bootstrap_ci([1.0, 4.0, 9.0]) == bootstrap_ci([1.0, 4.0, 9.0])
     assert fmt_interval([]) == "—" and fmt_interval([3.0]) == "3.00"
+
+
+def test_a_bootstrap_interval_of_three_runs_is_the_exact_bootstrap_distributions_quantiles():
+    """Three runs have 27 equally likely resamples; the mean's 2.5% and 97.5% quantiles over them are the
+    smallest and largest value (each resample of one value thrice has mass 1/27 = 3.7% > 2.5%)."""
+    import itertools
+
+    runs = [1.0, 4.0, 9.0]
+    means = np.array([np.mean(r) for r in itertools.product(runs, repeat=3)])
+    exact = (np.quantile(means, 0.025, method="inverted_cdf"), np.quantile(means, 0.975, method="inverted_cdf"))
+    assert exact == (1.0, 9.0)
+    for seed in (0, 1, 2):
+        assert bootstrap_ci(runs, seed=seed) == exact
+
+
+def test_the_interval_depends_on_its_seed_only_not_on_the_global_random_state():
+    """Tables rebuild byte for byte: an interval is a function of the runs and its seed."""
+    import random
+
+    sample = np.random.default_rng(3).normal(5.0, 1.0, 20)
+    first = bootstrap_ci(sample)
+    np.random.seed(123)
+    random.seed(123)
+    np.random.random(1000)
+    assert bootstrap_ci(sample) == first
+    assert bootstrap_ci(sample, seed=1) != first
 
 
 def test_a_count_interval_never_leaves_the_datas_range():

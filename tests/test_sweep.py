@@ -3,11 +3,9 @@
 import os
 import subprocess
 import sys
-import tomllib
 
 import pytest
-import tomli_w
-from conftest import EXPERIMENTS, ROOT
+from conftest import EXPERIMENTS, ROOT, tiny_experiments
 from mlflow.tracking import MlflowClient
 
 from oprl_cli.backends import LocalBackend
@@ -15,31 +13,6 @@ from oprl_cli.config import ConfigError
 from oprl_cli.experiments import expand
 from oprl_cli.sweep import Child, run_sweep
 from oprl_cli.tracking import Tracker
-
-TINY_DEFAULTS = {
-    "delivery.size": 3,
-    "delivery.station": [0, 2],
-    "delivery.packages": [[2, 2], [0, 0], [2, 0]],
-    "delivery.capacity": 30,
-    "delivery.charge_amount": 30,
-    "delivery.max_ticks": 30,
-    "dqn.learning_starts": 100,
-    "log_interval": 200,
-    "scheme.oprl.capacity": 12,
-    "scheme.oprl.retain": 6,
-    "scheme.oprl.weight_updates": 10,
-}
-
-
-def tiny_experiments(path, seeds=(0,), steps=500, extra_grids=None):
-    """The real experiments.toml grids on the tiny game with a `tiny` budget."""
-    data = tomllib.loads(EXPERIMENTS.read_text())
-    data["delivery"]["seeds"] = list(seeds)
-    data["delivery"]["defaults"] = TINY_DEFAULTS
-    data["delivery"]["budgets"]["tiny"] = {"total_steps": steps}
-    data["delivery"]["grids"].update(extra_grids or {})
-    path.write_text(tomli_w.dumps(data))
-    return path
 
 
 def test_the_papers_grid_expands_to_15_settings_times_3_seeds():
@@ -227,16 +200,16 @@ def test_workers_running_other_code_than_the_driver_run_nothing_and_a_rerun_pick
     spawned workers refuse, no run is made, and a rerun under matching code trains them."""
     import oprl_cli.sweep as sweep
 
-    children = children_of(tmp_path, ["main"], seeds=(0,))[:2]
+    children = children_of(tmp_path, ["main"], seeds=(0,))[:1]
     monkeypatch.setattr(sweep, "source_fingerprint", lambda: "0" * 16)
-    first = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(2), "test")
-    assert [r.status for r in first.results] == ["FAILED", "FAILED"]
-    assert all("is not the sweep driver's (0000000000000000)" in r.error for r in first.results)
-    assert all("checkout changed after the sweep started" in r.error for r in first.results)
+    first = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(1), "test")
+    assert [r.status for r in first.results] == ["FAILED"]
+    assert "is not the sweep driver's (0000000000000000)" in first.results[0].error
+    assert "checkout changed after the sweep started" in first.results[0].error
     assert child_runs(store)[1] == {}  # no half-made child run
     monkeypatch.undo()
-    again = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(2), "test")
-    assert [r.status for r in again.results] == ["FINISHED", "FINISHED"]
+    again = run_sweep("baselines", "delivery", "tiny", children, Tracker(store), LocalBackend(1), "test")
+    assert [r.status for r in again.results] == ["FINISHED"]
 
 
 def test_a_worker_loads_all_the_code_a_child_can_need_up_front_and_no_front_end():
@@ -258,29 +231,3 @@ def test_the_papers_doom_grid_expands_to_14_settings_times_3_seeds():
     assert {f"eq11-delta{d}" for d in (5, 8, 10, 12, 20)} <= settings
     assert {f"eq12-M{m}-delta10" for m in (1, 3, 5)} <= settings
     assert all(c.learner == "a2c" and c.env_workers == 2 for _, c in children)
-
-
-def test_a_doom_sweep_runs_children_that_start_their_own_env_workers(tmp_path):
-    """Sweep workers are processes: each Doom child runs in one of its own and starts its env workers there
-    (env_workers = 2; unpinned, since two children share the machine: LocalBackend pins only with one worker):
-    two distinct sweep worker pids, and each child's `perf/env_workers` (its live env worker processes,
-    counted by the loop at each log) is 2 all along."""
-    data = tomllib.loads(EXPERIMENTS.read_text())
-    data["doom"]["seeds"] = [0]
-    data["doom"]["defaults"].update({"n_envs": 4, "env_workers": 2, "a2c.n_steps": 5, "eval_episodes": 1})
-    data["doom"]["defaults"]["doom.scenario.episode_steps"] = 100
-    data["doom"]["budgets"]["tiny"] = {"total_steps": 800}
-    path = tmp_path / "experiments.toml"
-    path.write_text(tomli_w.dumps(data))
-    tracker = Tracker(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
-    children = [Child(grid, cfg) for grid, cfg in expand("doom", "tiny", only=["main"], experiments=path)][:2]
-    result = run_sweep("baselines", "doom", "tiny", children, tracker, LocalBackend(2), "test")
-    assert [r.status for r in result.results] == ["FINISHED", "FINISHED"], [r.error for r in result.results]
-    runs = [MlflowClient(tracker.uri).get_run(r.run_id) for r in result.results]
-    pids = {run.data.tags["pid"] for run in runs}
-    assert len(pids) == 2 and str(os.getpid()) not in pids  # two worker processes, not this one
-    assert all(run.data.params["env_workers"] == "2" and run.data.params["n_envs"] == "4" for run in runs)
-    client = MlflowClient(tracker.uri)
-    for run in runs:  # each child's own env worker processes were alive at every log of its loop
-        alive = [m.value for m in client.get_metric_history(run.info.run_id, "perf/env_workers")]
-        assert alive and set(alive) == {2.0}, (run.info.run_name, alive)

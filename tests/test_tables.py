@@ -2,14 +2,15 @@
 
 import pandas as pd
 import pytest
-from test_sweep import tiny_experiments
-from typer.testing import CliRunner
+from conftest import flat, one_line_error, oprl, store_uri, tiny_experiments
 
 from oprl_cli import paper
-from oprl_cli.cli import app
 from oprl_cli.collect import MISSING
 from oprl_cli.tables import delivery_tables, write
 from oprl_cli.tracking import Tracker
+
+# module fixtures: one worker builds them
+pytestmark = pytest.mark.xdist_group("tables")
 
 
 @pytest.fixture(scope="module")
@@ -17,7 +18,7 @@ def swept(tmp_path_factory):
     """The paper's grids on the tiny game, one seed, swept through the CLI into a fresh store."""
     tmp = tmp_path_factory.mktemp("swept")
     path = tiny_experiments(tmp / "experiments.toml", seeds=(0,), steps=400)
-    store = f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}"
+    store = store_uri(tmp / "mlruns")
     args = [
         "compare",
         "baselines",
@@ -30,8 +31,8 @@ def swept(tmp_path_factory):
         "--experiments",
         str(path),
     ]
-    result = CliRunner().invoke(app, args)
-    assert result.exit_code == 0, result.output
+    result = oprl(*args)
+    assert result.returncode == 0, result.output
     return tmp, path, store
 
 
@@ -89,22 +90,21 @@ def test_table_seeds_expects_the_seeds_a_compare_seeds_sweep_ran(swept, tmp_path
     its README's Regenerate line repeats the flag; N < 1 is refused by Typer."""
     _, path, store = swept
     argv = ["table", "--budget", "tiny", "--seeds", "3", "--out", str(tmp_path), "--tracking-uri", store]
-    result = CliRunner().invoke(app, [*argv, "--experiments", str(path)])
-    assert result.exit_code == 0, result.output
+    result = oprl(*argv, "--experiments", str(path))
+    assert result.returncode == 0, result.output
     table1 = (tmp_path / "delivery" / "table1.md").read_text()
     assert "| 1/3 " in table1 and "| 1/1 " not in table1
     readme = (tmp_path / "delivery" / "README.md").read_text()
     assert "--seeds 3 --budget tiny" in readme and "missing run: delivery__dynamic__eq10-delta5__s2" in readme
-    bad = CliRunner().invoke(app, ["table", "--seeds", "0", "--tracking-uri", store])
-    assert bad.exit_code == 2 and "--seeds" in bad.output
+    assert "--seeds" in one_line_error(oprl("table", "--seeds", "0", "--tracking-uri", store))
 
 
 def test_the_screen_leaves_out_the_rows_without_runs_the_files_keep_them(swept, tmp_path):
     _, path, store = swept
     argv = ["table", "--budget", "paper", "--out", str(tmp_path), "--tracking-uri", store, "--experiments", str(path)]
-    result = CliRunner().invoke(app, argv)
-    assert result.exit_code == 0, result.output
-    words = " ".join(result.output.split())
+    result = oprl(*argv)
+    assert result.returncode == 0, result.output
+    words = flat(result.stdout)
     assert "rows without finished runs at this budget: in the files only" in words
     assert "note: 15 expected runs missing (named in" in words and "missing run:" not in words
     assert "exact optimum" in words and "δ = 5" not in words  # the DP row rests on no run; eq. (10) has none
@@ -115,29 +115,27 @@ def test_the_screen_leaves_out_the_rows_without_runs_the_files_keep_them(swept, 
 def test_table_cli_writes_results_in_each_format(swept, tmp_path):
     _, path, store = swept
     for fmt, ext in (("markdown", "md"), ("latex", "tex")):
-        result = CliRunner().invoke(
-            app, ["table", "--format", fmt, "--out", str(tmp_path), "--tracking-uri", store, "--experiments", str(path)]
+        result = oprl(
+            "table", "--format", fmt, "--out", str(tmp_path), "--tracking-uri", store, "--experiments", str(path)
         )
-        assert result.exit_code == 0, result.output
+        assert result.returncode == 0, result.output
         assert (tmp_path / "delivery" / f"table1.{ext}").exists()
-    assert "Table I" in result.output and "Table II" in result.output and "wrote 4 files and 5 figures" in result.output
-    words = " ".join(result.output.split())
+    assert "Table I" in result.stdout and "Table II" in result.stdout and "wrote 4 files and 5 figures" in result.stdout
+    words = flat(result.stdout)
     assert "budget tiny: 400 env steps per run" in words and "the paper budget is 400,000 (--budget paper)" in words
     assert "exact optimum (DP)" in (tmp_path / "delivery" / "table1.tex").read_text()
-    bad = CliRunner().invoke(app, ["table", "--format", "docx", "--tracking-uri", store])
-    assert bad.exit_code == 2
 
 
 def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure(swept, tmp_path):
     _, path, store = swept
     argv = ["compare", "ablation", "--budget", "tiny", "--only", "before-fixes", "--workers", "1"]
-    result = CliRunner().invoke(app, [*argv, "--tracking-uri", store, "--experiments", str(path)])
-    assert result.exit_code == 0, result.output
-    assert "1 finished (0 of them resumed), 0 skipped" in " ".join(result.output.split())
+    result = oprl(*argv, "--tracking-uri", store, "--experiments", str(path))
+    assert result.returncode == 0, result.output
+    assert "1 finished (0 of them resumed), 0 skipped" in " ".join(result.stdout.split())
     # not a terminal: plain lines, the child's tenths of its budget and its end, no live display
     name = "delivery__oprl-before-fixes__M12-K6__s0"
-    assert f"{name}: 400/400 env steps (100%)" in result.output, result.output
-    assert f"[1/1 children] {name}: FINISHED" in result.output and "━" not in result.output
+    assert f"{name}: 400/400 env steps (100%)" in result.stdout, result.stdout
+    assert f"[1/1 children] {name}: FINISHED" in result.stdout and "━" not in result.stdout
     ts = delivery_tables(Tracker(store), "tiny", tmp_path, path)
     table = ts.tables["ablation"][1].set_index("configuration")
     assert table.index.tolist() == [

@@ -17,14 +17,16 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from conftest import flat, oprl_cli
+from conftest import flat, one_line_error, oprl, oprl_process, store_uri, tiny_experiments
 from mlflow.tracking import MlflowClient
-from test_sweep import tiny_experiments
 
 from oprl_cli.backends import RayBackend
 from oprl_cli.experiments import expand
 from oprl_cli.sweep import Child, run_sweep
 from oprl_cli.tracking import Tracker
+
+# One worker holds the module's servers and cluster (`ray stop --force` at the end stops every Ray process).
+pytestmark = pytest.mark.xdist_group("cluster")
 
 # Only the tests that start Ray need it; the tracking-server tests and the missing-Ray message run without it.
 needs_ray = pytest.mark.skipif(
@@ -152,7 +154,7 @@ def test_a_ray_sweep_on_two_nodes_against_a_tracking_server_then_a_table_from_it
     experiments = tiny_experiments(tmp_path / "experiments.toml", seeds=(0,))
     sweep = ["compare", "baselines", "--backend", "ray", "--ray-address", ray_cluster, "--tracking-uri", server]
     sweep += ["--budget", "tiny", "--only", "main", "--only", "oprl", "--experiments", str(experiments)]
-    first = oprl_cli(*sweep, timeout=300, env=with_token(ray_token))
+    first = oprl_process(*sweep, timeout=300, env=with_token(ray_token))
     assert first.returncode == 0, first.stderr + first.stdout
     assert "4 finished (0 of them resumed), 0 skipped" in flat(first.stdout)
     assert f"Ray ({ray_cluster}, 2 node(s))" in flat(first.stdout)
@@ -180,11 +182,16 @@ def test_a_ray_sweep_on_two_nodes_against_a_tracking_server_then_a_table_from_it
     nodes = {run.data.tags["ray_node_id"] for run in kids}
     assert len(nodes) == 2 and all(len(n) == 56 and int(n, 16) >= 0 for n in nodes), nodes
     assert parent.data.params["ray_nodes"] == "2"
-    # the artifacts really are on the server's side (proxied), readable by any client
-    policy = Tracker(server).download_torch(kids[0].info.run_id, "policy.pt")
-    assert policy
+    # the artifacts really are on the server's side (proxied), readable by any client: `oprl eval` reloads
+    # a child's policy through the server, and its greedy episode is the one the run recorded (a
+    # deterministic game, the same policy)
+    kid = kids[0]
+    evaluated = oprl("eval", kid.info.run_id, "--episodes", "1", "--tracking-uri", server)
+    assert evaluated.returncode == 0, evaluated.output
+    history = [m.value for m in client.get_metric_history(kid.info.run_id, "eval/deliveries")]
+    assert len(history) == 2 and history[1] == history[0] == kid.data.metrics["eval/deliveries"]
 
-    table = oprl_cli(
+    table = oprl_process(
         "table",
         "--budget",
         "tiny",
@@ -200,7 +207,7 @@ def test_a_ray_sweep_on_two_nodes_against_a_tracking_server_then_a_table_from_it
     readme = (tmp_path / "results" / "delivery" / "README.md").read_text()
     assert f"tracking store: {server}" in readme and "seeds found: 0" in readme
 
-    again = oprl_cli(*sweep, timeout=300, env=with_token(ray_token))
+    again = oprl_process(*sweep, timeout=300, env=with_token(ray_token))
     assert again.returncode == 0 and "0 finished (0 of them resumed), 4 skipped" in flat(again.stdout)
     assert len(children_runs(client, parent.info.run_id)) == 4
 
@@ -271,9 +278,9 @@ def test_a_cluster_refusing_the_clients_token_is_one_line_and_nothing_is_written
         env["RAY_AUTH_TOKEN"] = "0123456789abcdef" * 4
     elif client == "an unreadable token file":
         env["RAY_AUTH_TOKEN_PATH"] = str(missing)
-    uri = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    uri = store_uri(tmp_path / "mlruns")
     argv = ["compare", "baselines", "--backend", "ray", "--ray-address", ray_cluster, "--tracking-uri", uri]
-    result = oprl_cli(*argv, "--only", "main", env=env)
+    result = oprl_process(*argv, "--only", "main", env=env)
     assert result.returncode == 2, result.stderr + result.stdout
     assert result.stderr.strip() == (
         f"error: --ray-address {ray_cluster}: Ray token authentication failed ({reason.format(missing=missing)}); "
@@ -290,10 +297,10 @@ def test_the_ray_backend_without_an_address_uses_the_local_runtimes_own_token(tm
     home = tmp_path / "home"
     home.mkdir()
     experiments = tiny_experiments(tmp_path / "experiments.toml", seeds=(0,))
-    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    store = store_uri(tmp_path / "mlruns")
     argv = ["compare", "baselines", "--backend", "ray", "--tracking-uri", store, "--budget", "tiny"]
     env = {**NO_RAY_TOKEN, "HOME": str(home)}
-    result = oprl_cli(*argv, "--only", "main", "--experiments", str(experiments), env=env, timeout=300)
+    result = oprl_process(*argv, "--only", "main", "--experiments", str(experiments), env=env, timeout=300)
     assert result.returncode == 0, result.stderr + result.stdout
     assert "3 finished (0 of them resumed), 0 skipped" in flat(result.stdout)
     assert "Ray (local runtime, 1 node(s))" in flat(result.stdout)
@@ -306,7 +313,7 @@ def test_a_server_with_basic_auth_refuses_a_client_without_credentials_in_one_li
     without = {"MLFLOW_TRACKING_USERNAME": None, "MLFLOW_TRACKING_PASSWORD": None, "MLFLOW_TRACKING_TOKEN": None}
     wrong = {**without, "MLFLOW_TRACKING_USERNAME": "admin", "MLFLOW_TRACKING_PASSWORD": "not-the-password"}
     for env in (without, wrong):
-        refused = oprl_cli("train", "--set", "total_steps=100", "--tracking-uri", auth_server, env=env)
+        refused = oprl_process("train", "--set", "total_steps=100", "--tracking-uri", auth_server, env=env)
         assert refused.returncode == 2, refused.stderr + refused.stdout
         assert refused.stderr.strip() == (
             f"error: tracking server {auth_server} refused oprl's credentials (HTTP 401); set "
@@ -315,7 +322,7 @@ def test_a_server_with_basic_auth_refuses_a_client_without_credentials_in_one_li
         )
     admin = {**without, "MLFLOW_TRACKING_USERNAME": "admin", "MLFLOW_TRACKING_PASSWORD": ADMIN_PASSWORD}
     train = ["train", "--budget", "quick", "--set", "total_steps=600", "--set", "dqn.learning_starts=100"]
-    done = oprl_cli(*train, "--tracking-uri", auth_server, env=admin)
+    done = oprl_process(*train, "--tracking-uri", auth_server, env=admin)
     assert done.returncode == 0, done.stderr + done.stdout
     monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", "admin")  # this process's client reads them too
     monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", ADMIN_PASSWORD)
@@ -324,43 +331,14 @@ def test_a_server_with_basic_auth_refuses_a_client_without_credentials_in_one_li
     assert run.info.status == "FINISHED" and "eval/deliveries" in run.data.metrics
 
 
-def test_an_unreachable_tracking_server_is_one_line_from_the_health_check(tmp_path):
-    """The line is check_server's (a refused GET /health), not MLflow's client giving up after its
-    retries: that text is the evidence of the fast path. No wall-clock bound: an interpreter start with
-    torch and MLflow took 8 s here and over 20 s on a loaded CI machine; a hang still fails the test at
-    oprl_cli's timeout."""
-    dead = f"http://127.0.0.1:{free_port()}"
-    for args in (["table"], ["runs"], ["train", "--set", "total_steps=100"], ["eval", "abc"]):
-        out = ["--out", str(tmp_path)] if args == ["table"] else []
-        result = oprl_cli(*args, *out, "--tracking-uri", dead, timeout=60)
-        assert result.returncode == 2, (args, result.stderr)
-        assert result.stderr.strip() == (
-            f"error: tracking server {dead} is unreachable ([Errno 111] Connection refused); "
-            "start it or fix --tracking-uri"
-        )
-    assert not list(tmp_path.iterdir())
-
-
-@needs_ray
-def test_ray_refuses_a_local_store_for_a_remote_cluster(tmp_path):
-    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
-    result = oprl_cli(
-        "compare", "baselines", "--backend", "ray", "--ray-address", "203.0.113.7:6379", "--tracking-uri", store
-    )
-    assert result.returncode == 2
-    assert "is on this machine's disk, which Ray workers on other machines cannot write" in result.stderr
-    assert "--tracking-uri http://HOST:5000" in result.stderr and "Traceback" not in result.stderr
-
-
 def test_without_ray_installed_the_ray_backend_says_how_to_install_it(tmp_path):
     shadow = tmp_path / "shadow" / "ray"
     shadow.mkdir(parents=True)
     (shadow / "__init__.py").write_text("raise ImportError('ray is not installed')\n")
-    store = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
-    result = oprl_cli(
+    store = store_uri(tmp_path / "mlruns")
+    result = oprl_process(
         "compare", "baselines", "--backend", "ray", "--tracking-uri", store, env={"PYTHONPATH": str(shadow.parent)}
     )
-    assert result.returncode == 2
-    assert result.stderr.strip() == (
+    assert one_line_error(result) == (
         "error: --backend ray needs Ray, an optional extra: pip install -e '.[ray]' (or pip install 'ray>=2.52')"
     )

@@ -1,0 +1,90 @@
+"""Doom training end to end (the slow tier): the modified "defend the line" on real ViZDoom, A2C with
+OP-RL and main-only through the one trainer loop, as a sweep of two children in two worker processes that
+each start their own env workers, then `oprl eval --record` and `oprl table --env doom` on those runs.
+A Doom run resumed after SIGINT is in test_faults.py; the scenario's rules are in tests/test_doom.py."""
+
+import re
+import tomllib
+
+import numpy as np
+import pandas as pd
+import pytest
+import tomli_w
+from conftest import EXPERIMENTS, flat, oprl
+from mlflow.tracking import MlflowClient
+
+from oprl_cli.config import parse_set
+
+DOOM_SETS = [
+    "total_steps=1200",
+    "n_envs=4",
+    "env_workers=2",
+    "a2c.n_steps=5",
+    "eval_episodes=1",
+    "log_interval=200",
+    "doom.scenario.episode_steps=150",
+    "scheme.oprl.capacity=4",
+    "scheme.oprl.retain=2",
+    "scheme.oprl.weight_updates=5",
+]
+
+
+def test_a_doom_sweep_trains_a2c_with_oprl_and_main_only_then_records_and_tabulates(store, tmp_path):
+    # DOOM_SETS as a budget of the real grids, so that the table finds the runs as the grids' seed 0
+    experiments = tmp_path / "experiments.toml"
+    data = tomllib.loads(EXPERIMENTS.read_text())
+    data["doom"]["seeds"] = [0]
+    data["doom"]["budgets"]["tiny"] = dict(parse_set(item) for item in DOOM_SETS)
+    experiments.write_text(tomli_w.dumps(data))
+    common = ["--budget", "tiny", "--tracking-uri", store, "--experiments", str(experiments)]
+    sweep = oprl("compare", "baselines", "--env", "doom", "--only", "main:gamma0.95", "--only", "oprl",
+                 "--workers", "2", *common)  # fmt: skip
+    assert sweep.returncode == 0, sweep.output
+    assert "2 finished (0 of them resumed), 0 skipped" in flat(sweep.stdout)
+
+    client = MlflowClient(store)
+    exp = client.get_experiment_by_name("oprl-doom")
+    runs = {r.info.run_name: r for r in client.search_runs([exp.experiment_id]) if "config_hash" in r.data.tags}
+    assert sorted(runs) == ["doom__main__gamma0.95__s0", "doom__oprl__M4-K2__s0"]
+    # two sweep worker processes, not this one; each child's own env worker processes (unpinned: two
+    # children share the machine) were alive at every log of its loop
+    assert len({r.data.tags["pid"] for r in runs.values()}) == 2
+    for run in runs.values():
+        assert run.info.status == "FINISHED" and run.data.params["learner"] == "a2c"
+        assert run.data.params["env_workers"] == "2" and run.data.params["n_envs"] == "4"
+        alive = [m.value for m in client.get_metric_history(run.info.run_id, "perf/env_workers")]
+        assert alive and set(alive) == {2.0}, (run.info.run_name, alive)
+        metrics = run.data.metrics
+        assert {"train/policy_loss", "train/value_loss", "rollout/kills", "eval/kills", "perf/sps"} <= set(metrics)
+        shares = [v for k, v in metrics.items() if k.startswith("perf/share_")]
+        assert shares and sum(shares) == pytest.approx(1.0, abs=1e-3)  # the loop's time, phase by phase
+        steps = [m.step for m in client.get_metric_history(run.info.run_id, "train/policy_loss")]
+        assert steps == sorted(set(steps)) and steps[-1] <= 1200  # step = env steps, each logged once
+    oprl_run = runs["doom__oprl__M4-K2__s0"]
+    assert oprl_run.data.params["scheme.oprl.capacity"] == "4" and "balancer/pair_accuracy" in oprl_run.data.metrics
+    artifacts = {a.path for a in client.list_artifacts(oprl_run.info.run_id)}
+    assert {"policy.pt", "weight_net.pt", "eval_trace.csv", "config.toml"} <= artifacts
+    trace = pd.read_csv(client.download_artifacts(oprl_run.info.run_id, "eval_trace.csv", str(tmp_path)))
+    assert {"health", "ammo", "w_kills", "w_clips", "w_medkits"} <= set(trace.columns)
+    w = trace[["w_kills", "w_clips", "w_medkits"]].to_numpy()
+    assert np.allclose(w.sum(axis=1), 1.0, atol=1e-5)  # softmax weights (eq. (4))
+
+    recorded = oprl("eval", oprl_run.info.run_id, "--record", "--tracking-uri", store)
+    assert recorded.returncode == 0, recorded.output
+    local = client.download_artifacts(oprl_run.info.run_id, "eval/episode.gif", str(tmp_path))
+    from PIL import Image
+
+    gif = Image.open(local)
+    assert gif.n_frames >= 2 and gif.size[0] == 480  # 160 px frames enlarged 3x, counters above
+
+    out = tmp_path / "results"
+    table = oprl("table", "--env", "doom", "--out", str(out), *common)
+    assert table.returncode == 0, table.output
+    table3 = (out / "doom" / "table3.md").read_text()
+    assert "scripted reference agent" in table3 and "84" in table3  # the paper's OP-RL kills, beside ours
+    assert all((out / "doom" / name).exists() for name in ("fig8a.png", "fig8b.png", "fig10.png", "README.md"))
+    # OP-RL's weights per run, and its balancer diagnostics over training (issue 16, item 1)
+    weights = (out / "doom" / "weights.md").read_text()
+    row = re.search(r"\| M4-K2\s+\|\s+0 \|\s+(\d+) \|", weights)
+    assert row and "corr(health, w_kills)" in weights, weights
+    assert (out / "doom" / "balancer.png").exists()
