@@ -82,6 +82,35 @@ def tiny_experiments(path, seeds=(0,), steps=500, extra_grids=None):
     return path
 
 
+# The tiny OP-RL run of the fault tests: a checkpoint every 500 env steps.
+TINY_OPRL = [f"{k}={v}".replace(" ", "") for k, v in TINY_GAME.items()] + [
+    "total_steps=3000",
+    "dqn.learning_starts=200",
+    "log_interval=500",
+    "scheme.oprl.capacity=20",
+    "scheme.oprl.retain=10",
+    "scheme.oprl.weight_updates=20",
+    "checkpoint.every_steps=500",
+]
+
+
+def train_cmd(store, *extra):
+    """`oprl train` of the tiny OP-RL config; `extra` last, so that its --set items win."""
+    args = ["train", "--scheme", "oprl", "--tracking-uri", store, "--experiments", str(EXPERIMENTS)]
+    for item in TINY_OPRL:
+        args += ["--set", item]
+    return [*args, *extra]
+
+
+def all_runs(store, env="oprl-delivery"):
+    """A client of `store` and the runs of `env`'s experiment (none if it does not exist)."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(store)
+    exp = client.get_experiment_by_name(env)
+    return client, ([] if exp is None else client.search_runs([exp.experiment_id]))
+
+
 # --- MLflow stores -------------------------------------------------------------------------------------------
 
 

@@ -5,34 +5,10 @@ written). Signals, kill -9 and resumes across processes are in the slow tier (te
 from pathlib import Path
 
 import pytest
-from conftest import EXPERIMENTS, TINY_GAME, one_line_error, oprl, oprl_process, store_uri
+from conftest import all_runs, one_line_error, oprl, oprl_process, store_uri, train_cmd
 from mlflow.tracking import MlflowClient
 
 from oprl_cli import checkpoint
-
-TINY = [f"{k}={v}".replace(" ", "") for k, v in TINY_GAME.items()] + [
-    "total_steps=3000",
-    "dqn.learning_starts=200",
-    "log_interval=500",
-    "scheme.oprl.capacity=20",
-    "scheme.oprl.retain=10",
-    "scheme.oprl.weight_updates=20",
-    "checkpoint.every_steps=500",
-]
-
-
-def train_cmd(store, *extra):
-    """`oprl train` of the tiny OP-RL config; `extra` last, so that its --set items win."""
-    args = ["train", "--scheme", "oprl", "--tracking-uri", store, "--experiments", str(EXPERIMENTS)]
-    for item in TINY:
-        args += ["--set", item]
-    return [*args, *extra]
-
-
-def all_runs(store, env="oprl-delivery"):
-    client = MlflowClient(store)
-    exp = client.get_experiment_by_name(env)
-    return client, ([] if exp is None else client.search_runs([exp.experiment_id]))
 
 
 def test_resume_refuses_what_it_cannot_continue(store):

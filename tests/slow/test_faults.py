@@ -11,28 +11,11 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import EXPERIMENTS, ROOT, TINY_GAME, flat, one_line_error, oprl, store_uri, tiny_experiments
+from conftest import EXPERIMENTS, ROOT, all_runs, flat, one_line_error, oprl, store_uri, tiny_experiments, train_cmd
 from mlflow.tracking import MlflowClient
 
 from oprl_cli import checkpoint
 from oprl_cli.runner import stale
-
-TINY = [f"{k}={v}".replace(" ", "") for k, v in TINY_GAME.items()] + [
-    "total_steps=3000",
-    "dqn.learning_starts=200",
-    "log_interval=500",
-    "scheme.oprl.capacity=20",
-    "scheme.oprl.retain=10",
-    "scheme.oprl.weight_updates=20",
-    "checkpoint.every_steps=500",
-]
-
-
-def train_cmd(store, *extra):
-    args = ["train", "--scheme", "oprl", "--tracking-uri", store, "--experiments", str(EXPERIMENTS), *extra]
-    for item in TINY:
-        args += ["--set", item]
-    return args
 
 
 def spawn(*args, **kw):
@@ -46,12 +29,6 @@ def spawn(*args, **kw):
         start_new_session=True,
         **kw,
     )
-
-
-def all_runs(store, env="oprl-delivery"):
-    client = MlflowClient(store)
-    exp = client.get_experiment_by_name(env)
-    return client, ([] if exp is None else client.search_runs([exp.experiment_id]))
 
 
 def wait_for(predicate, timeout=120, what="condition"):
