@@ -111,13 +111,15 @@ def _first_runs(cells: list[Cell]) -> list[tuple[str, str]]:
 def _low_edge(key: str) -> float:
     """The low edge of a bin's metric key `..._<lo>-<hi>`."""
     low = re.match(r"-?[^-]+", key.rsplit("_", 1)[1])
-    assert low is not None  # a bin name has its edges (diagnostics._bin_name)
+    assert low is not None  # a bin name has its edges (diagnostics.bin_name)
     return float(low[0])
 
 
 def plot_balancer(tracker: RunSource, cells: list[Cell], path: Path, objective: str, feature: str) -> str | None:
     """Per cell (one line each, seed 0's run): ordered pairs by clause, the largest logit gap, and the weight
-    of `objective` at its rewarded steps per bin of `feature`, over env steps. None when no run has them."""
+    of `objective` at its rewarded steps per bin of `feature`, over env steps; for runs that logged the
+    convex reference of eq. (9), its weights (dashed) and a fourth panel, the net's end-of-fit loss beside
+    the reference's. None when no run has them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -126,9 +128,15 @@ def plot_balancer(tracker: RunSource, cells: list[Cell], path: Path, objective: 
     runs = _first_runs(cells)
     if not runs:
         return None
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    histories = {
+        run_id: {k: np.asarray(tracker.metric_history(run_id, k)).reshape(-1, 2) for k in tracker.metric_keys(run_id)}
+        for _, run_id in runs
+    }
+    # runs since the convex reference of eq. (9) (balance/reference.py) also get its panel and its weights
+    with_reference = any("balancer/reference_loss" in h for h in histories.values())
+    fig, axes = plt.subplots(1, 4 if with_reference else 3, figsize=(20 if with_reference else 15, 4))
     for label, run_id in runs:
-        history = {k: np.asarray(tracker.metric_history(run_id, k)).reshape(-1, 2) for k in tracker.metric_keys(run_id)}
+        history = histories[run_id]
         pareto, absolute = history.get("balancer/pairs_pareto_only"), history.get("balancer/pairs_absolute")
         if pareto is not None and absolute is not None and len(pareto) == len(absolute):
             axes[0].plot(pareto[:, 0], pareto[:, 1] / np.maximum(pareto[:, 1] + absolute[:, 1], 1), label=label)
@@ -136,10 +144,21 @@ def plot_balancer(tracker: RunSource, cells: list[Cell], path: Path, objective: 
             axes[1].plot(*history["balancer/logit_gap_max"].T, label=label)
         bins = [k for k in history if k.startswith(f"balancer/w_{objective}/{feature}_")]
         for key in sorted(bins, key=_low_edge):
-            axes[2].plot(*history[key].T, label=f"{label}: {key.rsplit('/', 1)[1]}")
+            (line,) = axes[2].plot(*history[key].T, label=f"{label}: {key.rsplit('/', 1)[1]}")
+            ref = history.get(key.replace("balancer/w_", "balancer/ref_w_", 1))
+            if ref is not None:  # the reference's weight in the same bin, dashed in the same colour
+                axes[2].plot(*ref.T, ls="--", color=line.get_color())
+        if with_reference and "balancer/reference_loss" in history:
+            (line,) = axes[3].plot(*history["balancer/loss_end"].T, label=f"{label}: net")
+            axes[3].plot(
+                *history["balancer/reference_loss"].T, ls="--", color=line.get_color(), label=f"{label}: reference"
+            )
     axes[0].set(title="Pareto-only share of the ordered pairs", xlabel="env steps")
     axes[1].set(title="largest logit gap (softmax saturates past ~20)", xlabel="env steps")
     axes[2].set(title=f"w_{objective} at its rewarded steps, by {feature}", xlabel="env steps", ylim=(-0.02, 1.02))
+    if with_reference:
+        axes[2].set_title(f"w_{objective} at its rewarded steps, by {feature} (dashed: convex reference)")
+        axes[3].set(title="eq. (9) per pair at the fit's end: net vs convex reference", xlabel="env steps")
     for ax in axes:
         ax.legend(fontsize=7)
     fig.tight_layout()

@@ -69,6 +69,11 @@ def test_parse_set(item, expected):
             {"scheme.oprl.clauses": "both"},
             "scheme.oprl.clauses: unknown clauses 'both'; allowed: op-pareto, absolute, pareto-only",
         ),
+        ({"scheme.oprl.optimizer": "sgd"}, "scheme.oprl.optimizer: unknown optimizer 'sgd'; allowed: adam, lbfgs"),
+        (
+            {"scheme.oprl.optimizer": "lbfgs", "scheme.oprl.holdout": 0.2},
+            "scheme.oprl.holdout: lbfgs fits every pair: holdout must be 0",
+        ),
     ],
 )
 def test_bad_values_are_named(overrides, message):

@@ -9,7 +9,8 @@ One iteration, driven by the trainer:
 PolicyUpdate (lines 13-16) is the learner's own update schedule: every learner step scalarises
 its batch with the CURRENT W, so the policy always optimises the latest balanced reward (eq. (6)).
 With `policy_waits` (the default) the policy does not learn before the first WeightUpdate.
-The fit itself is `preference.fit`; what each iteration did is logged by `diagnostics`.
+The fit itself is `preference.fit`; what each iteration did is logged by `diagnostics`, with the convex
+reference of eq. (9) on the same pairs (`reference.py`): how far the fit is from eq. (9)'s optimum.
 """
 
 from __future__ import annotations
@@ -25,8 +26,10 @@ from oprl_cli import obs as obs_util
 from oprl_cli.balance import diagnostics
 from oprl_cli.balance.base import RewardScheme, Trajectory
 from oprl_cli.balance.buffer import Packed, TrajectoryBuffer
+from oprl_cli.balance.diagnostics import BINS
 from oprl_cli.balance.op_pareto import by_absolute_clause
 from oprl_cli.balance.preference import fit
+from oprl_cli.balance.reference import reference_optimum
 from oprl_cli.balance.weight_net import WeightNet
 from oprl_cli.config import OPRLConfig
 from oprl_cli.env_info import EnvInfo
@@ -59,6 +62,16 @@ class OPRL(RewardScheme):
         )
 
     def _new_optimizer(self) -> torch.optim.Optimizer:
+        if self.cfg.optimizer == "lbfgs":  # full batch: one step() runs the whole fit (preference.fit)
+            return torch.optim.LBFGS(
+                self.net.parameters(),
+                lr=1.0,
+                max_iter=self.cfg.weight_updates,
+                history_size=20,
+                tolerance_grad=1e-9,
+                tolerance_change=1e-12,
+                line_search_fn="strong_wolfe",
+            )
         return torch.optim.Adam(
             self.net.parameters(), lr=self.cfg.learning_rate, weight_decay=self.cfg.weight_decay, fused=True
         )
@@ -105,6 +118,7 @@ class OPRL(RewardScheme):
             metrics.update(
                 fit(lambda ids: self.learned_returns(packed, ids), self.optimizer, fitted, self.cfg, self.rng)
             )
+            metrics.update(self._reference(packed, fitted, metrics["balancer/loss_end"]))
         n = len(returns)
         metrics.update(
             {
@@ -123,6 +137,18 @@ class OPRL(RewardScheme):
         self.iteration += 1
         metrics["perf/balancer_seconds"] = time.perf_counter() - t0
         return metrics
+
+    def _reference(self, packed: Packed, fitted: np.ndarray, net_loss: float) -> dict[str, float]:
+        """The convex reference of eq. (9) on the fitted pairs (`reference.py`), beside the net's loss."""
+        rewards = packed.rewards.numpy()
+        if self.feature is None:
+            bins, n_bins = np.zeros(len(rewards), np.int64), 1
+        else:
+            bins, n_bins = diagnostics.state_bins(diagnostics.feature_values(packed, self.feature), self.feature), BINS
+        ref = reference_optimum(rewards, packed.offsets, bins, n_bins, fitted, self.cfg.label_noise)
+        if ref is None:  # a row rewards two objectives: no convex reference (module docstring)
+            return {}
+        return diagnostics.reference_metrics(ref, net_loss, self.feature, self.info.objective_names)
 
     def _fitted_pairs(self, returns: np.ndarray, pairs: np.ndarray) -> np.ndarray:
         """The ordered pairs WeightUpdate fits: all of them, or one clause's (`clauses`). The diagnostics

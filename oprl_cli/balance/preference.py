@@ -10,6 +10,10 @@ and the net can no longer move (see `diagnostics.logit_gaps`). The settings, eac
 - weight decay (Adam's L2 term) on the net's parameters;
 - refit: a freshly initialised net (and optimiser) at each iteration instead of a warm start;
 - early stopping: a share of the pairs held out, the fit stopped once their loss stops improving.
+
+The optimiser is a setting too (`optimizer`): Adam on batches of pairs, or full-batch L-BFGS, which on
+the committed Doom buffer leaves the saturated corner where Adam stalls above eq. (9)'s convex reference
+(`reference.py`, results/doom/buffers/README.md).
 """
 
 from __future__ import annotations
@@ -45,7 +49,12 @@ def fit(
     rng: np.random.Generator,
 ) -> dict[str, float]:
     """Up to `cfg.weight_updates` Adam steps on batches of `pairs` ([P, 2], better first); `returns_of(ids)`
-    gives the learned returns of trajectories `ids` (differentiable). Returns `balancer/` metrics."""
+    gives the learned returns of trajectories `ids` (differentiable). Returns `balancer/` metrics: `loss`,
+    the mean over the steps' batches, and `loss_end`, eq. (9) on all of `pairs` once the fit is done (what
+    the convex reference is compared with: `reference.py`)."""
+    everything = pairs
+    if isinstance(optimizer, torch.optim.LBFGS):
+        return _fit_full_batch(returns_of, optimizer, pairs, cfg)
     held = np.zeros((0, 2), dtype=pairs.dtype)
     if cfg.holdout > 0 and len(pairs) >= 10:
         order = rng.permutation(len(pairs))
@@ -67,10 +76,38 @@ def fit(
             best, stale = (now, 0) if now < best - 1e-4 else (best, stale + 1)
             if stale >= PATIENCE:
                 break
-    metrics = {"balancer/loss": float(np.mean(losses)), "balancer/fit_steps": float(steps)}
+    with torch.no_grad():
+        end = _loss(returns_of, everything, cfg.label_noise).item()
+    metrics = {"balancer/loss": float(np.mean(losses)), "balancer/loss_end": end, "balancer/fit_steps": float(steps)}
     if len(held):
         metrics["balancer/heldout_loss"] = best
     return metrics
+
+
+def _fit_full_batch(
+    returns_of: Callable[[np.ndarray], torch.Tensor], optimizer: torch.optim.LBFGS, pairs: np.ndarray, cfg: OPRLConfig
+) -> dict[str, float]:
+    """`scheme.oprl.optimizer = "lbfgs"`: eq. (9) on every pair at each evaluation, one L-BFGS step() of at
+    most `weight_updates` iterations (the optimiser's max_iter). No pair is sampled: no RNG is drawn."""
+    losses: list[float] = []
+
+    def closure() -> torch.Tensor:
+        optimizer.zero_grad(set_to_none=True)
+        loss = _loss(returns_of, pairs, cfg.label_noise)
+        loss.backward()
+        losses.append(loss.item())
+        return loss
+
+    optimizer.step(closure)  # type: ignore[no-untyped-call]  # (torch leaves LBFGS.step unannotated)
+    with torch.no_grad():
+        end = _loss(returns_of, pairs, cfg.label_noise).item()
+    iterations = optimizer.state[optimizer.param_groups[0]["params"][0]].get("n_iter", 0)
+    return {
+        "balancer/loss": float(np.mean(losses)),
+        "balancer/loss_end": end,
+        "balancer/fit_steps": float(iterations),
+        "balancer/fit_evaluations": float(len(losses)),
+    }
 
 
 def _loss(returns_of: Callable[[np.ndarray], torch.Tensor], batch: np.ndarray, label_noise: float) -> torch.Tensor:
