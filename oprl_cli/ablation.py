@@ -157,8 +157,10 @@ def plot_balancer(tracker: RunSource, cells: list[Cell], path: Path, objective: 
     axes[1].set(title="largest logit gap (softmax saturates past ~20)", xlabel="env steps")
     axes[2].set(title=f"w_{objective} at its rewarded steps, by {feature}", xlabel="env steps", ylim=(-0.02, 1.02))
     if with_reference:
-        axes[2].set_title(f"w_{objective} at its rewarded steps, by {feature} (dashed: convex reference)")
-        axes[3].set(title="eq. (9) per pair at the fit's end: net vs convex reference", xlabel="env steps")
+        axes[2].set_title(f"w_{objective} at its rewarded steps, by {feature}\n(dashed: eq. (9)'s convex reference)")
+        axes[3].set(
+            title="eq. (9) per pair at the fit's end:\nnet (solid) vs convex reference (dashed)", xlabel="env steps"
+        )
     for ax in axes:
         ax.legend(fontsize=7)
     fig.tight_layout()

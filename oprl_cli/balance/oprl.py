@@ -169,7 +169,8 @@ class OPRL(RewardScheme):
         return diagnostics.of_fit(logits, packed, returns, pairs, self.feature, self.info.objective_names)
 
     def pair_accuracy(self, packed: Packed, pairs: np.ndarray) -> float:
-        """Share of strictly ordered buffer pairs whose order the learned returns reproduce."""
+        """Share of strictly ordered buffer pairs whose order the learned returns reproduce (strictly: a tie,
+        equal learned returns, counts as wrong)."""
         if not len(pairs):
             return float("nan")
         with torch.no_grad():
