@@ -8,6 +8,7 @@ import io
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tomllib
@@ -232,6 +233,13 @@ def one_line_error(result: Ran, code: int = 2) -> str:
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
     return lines[0]
+
+
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on now (for a server to start on, or to find refused)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def flat(text: str) -> str:

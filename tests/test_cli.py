@@ -2,14 +2,13 @@
 
 import os
 import re
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
-from conftest import EXPERIMENTS, TINY_GAME, one_line_error, oprl
+from conftest import EXPERIMENTS, TINY_GAME, free_port, one_line_error, oprl
 from mlflow.tracking import MlflowClient
 
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -28,12 +27,6 @@ def train_args(store, *extra):
     for item in TINY_SETS:
         args += ["--set", item]
     return args
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def runs(store):

@@ -9,7 +9,6 @@ import contextlib
 import importlib.util
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,7 +16,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from conftest import flat, one_line_error, oprl, oprl_process, store_uri, tiny_experiments
+from conftest import flat, free_port, one_line_error, oprl, oprl_process, store_uri, tiny_experiments
 from mlflow.tracking import MlflowClient
 
 from oprl_cli.backends import RayBackend
@@ -33,12 +32,6 @@ needs_ray = pytest.mark.skipif(
     importlib.util.find_spec("ray") is None, reason="Ray is not installed (the ray extra: pip install -e '.[ray]')"
 )
 BIN = Path(sys.executable).parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextlib.contextmanager
