@@ -28,7 +28,7 @@ from oprl_cli.balance.base import RewardScheme, Trajectory
 from oprl_cli.balance.buffer import Packed, TrajectoryBuffer
 from oprl_cli.balance.diagnostics import BINS
 from oprl_cli.balance.op_pareto import by_absolute_clause
-from oprl_cli.balance.preference import fit
+from oprl_cli.balance.preference import fit, preference_loss
 from oprl_cli.balance.reference import reference_optimum
 from oprl_cli.balance.weight_net import WeightNet
 from oprl_cli.config import OPRLConfig
@@ -118,12 +118,17 @@ class OPRL(RewardScheme):
             metrics.update(
                 fit(lambda ids: self.learned_returns(packed, ids), self.optimizer, fitted, self.cfg, self.rng)
             )
-            metrics.update(self._reference(packed, fitted, metrics["balancer/loss_end"]))
+        with torch.no_grad():  # the fitted net's returns: its end-of-fit loss and its pair accuracy read them
+            learned = self.learned_returns(packed, np.arange(len(self.buffer)))
+        if len(fitted):
+            end = preference_loss(learned[fitted[:, 0]], learned[fitted[:, 1]], self.cfg.label_noise).item()
+            metrics["balancer/loss_end"] = end  # eq. (9) on the fitted pairs at the END of the fit
+            metrics.update(self._reference(packed, fitted, end))
         n = len(returns)
         metrics.update(
             {
                 "balancer/iteration": float(self.iteration),
-                "balancer/pair_accuracy": self.pair_accuracy(packed, pairs),
+                "balancer/pair_accuracy": pair_accuracy(learned.numpy(), pairs),
                 "balancer/ordered_pair_share": len(pairs) / max(n * (n - 1) / 2, 1),
                 "balancer/buffer_best_main": float(returns[:, 0].max()),
                 "balancer/buffer_mean_main": float(returns[:, 0].mean()),
@@ -168,15 +173,6 @@ class OPRL(RewardScheme):
             logits = self.net.logits(packed.obs, packed.actions)
         return diagnostics.of_fit(logits, packed, returns, pairs, self.feature, self.info.objective_names)
 
-    def pair_accuracy(self, packed: Packed, pairs: np.ndarray) -> float:
-        """Share of strictly ordered buffer pairs whose order the learned returns reproduce (strictly: a tie,
-        equal learned returns, counts as wrong)."""
-        if not len(pairs):
-            return float("nan")
-        with torch.no_grad():
-            ret = self.learned_returns(packed, np.arange(len(self.buffer))).numpy()
-        return float(np.mean(ret[pairs[:, 0]] > ret[pairs[:, 1]]))
-
     def state_dict(self) -> dict[str, Any]:
         return {
             "net": self.net.state_dict(),
@@ -193,3 +189,11 @@ class OPRL(RewardScheme):
         self.buffer.load_state_dict(state["buffer"])
         self.pending, self.iteration = state["pending"], state["iteration"]
         self.rng.bit_generator.state = state["rng"]
+
+
+def pair_accuracy(learned: np.ndarray, pairs: np.ndarray) -> float:
+    """Share of strictly ordered buffer pairs whose order the learned returns reproduce (strictly: a tie,
+    equal learned returns, counts as wrong)."""
+    if not len(pairs):
+        return float("nan")
+    return float(np.mean(learned[pairs[:, 0]] > learned[pairs[:, 1]]))

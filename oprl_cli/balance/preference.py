@@ -49,10 +49,8 @@ def fit(
     rng: np.random.Generator,
 ) -> dict[str, float]:
     """Up to `cfg.weight_updates` Adam steps on batches of `pairs` ([P, 2], better first); `returns_of(ids)`
-    gives the learned returns of trajectories `ids` (differentiable). Returns `balancer/` metrics: `loss`,
-    the mean over the steps' batches, and `loss_end`, eq. (9) on all of `pairs` once the fit is done (what
-    the convex reference is compared with: `reference.py`)."""
-    everything = pairs
+    gives the learned returns of trajectories `ids` (differentiable). Returns `balancer/` metrics (`loss`:
+    the mean over the steps' batches; eq. (9) at the fit's end is the scheme's, `OPRL.update`)."""
     if isinstance(optimizer, torch.optim.LBFGS):
         return _fit_full_batch(returns_of, optimizer, pairs, cfg)
     held = np.zeros((0, 2), dtype=pairs.dtype)
@@ -76,9 +74,7 @@ def fit(
             best, stale = (now, 0) if now < best - 1e-4 else (best, stale + 1)
             if stale >= PATIENCE:
                 break
-    with torch.no_grad():
-        end = _loss(returns_of, everything, cfg.label_noise).item()
-    metrics = {"balancer/loss": float(np.mean(losses)), "balancer/loss_end": end, "balancer/fit_steps": float(steps)}
+    metrics = {"balancer/loss": float(np.mean(losses)), "balancer/fit_steps": float(steps)}
     if len(held):
         metrics["balancer/heldout_loss"] = best
     return metrics
@@ -99,12 +95,9 @@ def _fit_full_batch(
         return loss
 
     optimizer.step(closure)  # type: ignore[no-untyped-call]  # (torch leaves LBFGS.step unannotated)
-    with torch.no_grad():
-        end = _loss(returns_of, pairs, cfg.label_noise).item()
     iterations = optimizer.state[optimizer.param_groups[0]["params"][0]].get("n_iter", 0)
     return {
         "balancer/loss": float(np.mean(losses)),
-        "balancer/loss_end": end,
         "balancer/fit_steps": float(iterations),
         "balancer/fit_evaluations": float(len(losses)),
     }

@@ -65,11 +65,12 @@ def refit_by_clause(
     path: Path, env: str, seeds: int = 3, cfg: OPRLConfig | None = None, clause_settings: list[str] | None = None
 ) -> pd.DataFrame:
     """One row per (clauses, torch seed): the pairs fitted, the weights by state bin after one WeightUpdate
-        of a fresh net on the buffer saved at `path`, the largest logit gap, and the share of ALL ordered pairs
-        the fit reproduces, and eq. (9) at the fit's end beside the convex reference on the same pairs (the gap
-    in percent of the reference: above 0 the fit has not reached eq. (9)'s optimum). The net is built for `env` at its default settings (its observation bounds scale the
-        net's input), as the runs of the shipped grids are; a buffer of a run with other env settings would
-        be fitted with that run's inputs scaled differently."""
+    of a fresh net on the buffer saved at `path`, the largest logit gap, the share of ALL ordered pairs the
+    fit reproduces, and eq. (9) at the fit's end beside the convex reference on the same pairs (the gap in
+    percent of the reference: above 0 the fit has not reached eq. (9)'s optimum). The net is built for
+    `env` at its default settings (its observation bounds scale the net's input), as the runs of the
+    shipped grids are; a buffer of a run with other env settings would be fitted with that run's inputs
+    scaled differently."""
     from oprl_cli.balance.oprl import OPRL
     from oprl_cli.registry import probe
 
