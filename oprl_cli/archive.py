@@ -8,7 +8,7 @@ diagnostics (`HISTORIES_LEFT_OUT`: their final values only), downsampled to abou
 from a history — its last episodes, its best value — is exact). One gzip'd JSON file, written
 deterministically (sorted, no timestamp in the gzip header), a few MB for a paper sweep.
 
-`Archive` answers the read calls of `tracking.Tracker` that `oprl_cli.tables` makes (search_runs,
+`Archive` (over one archive, or several of one env and budget) answers the read calls of `tracking.Tracker` that `oprl_cli.tables` makes (search_runs,
 download_text, download_torch, metric_keys, metric_history), so `oprl table --archive FILE` rebuilds the
 committed tables from the repository alone, with no tracking store.
 """
@@ -20,6 +20,7 @@ import datetime as dt
 import gzip
 import io
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -106,27 +107,36 @@ def export(tracker: Tracker, env: str, budget: str, path: Path) -> int:
 
 
 class Archive:
-    """A read-only store over an exported archive, with the reads the table builders make."""
+    """A read-only store over one exported archive, or several of one env and budget read as one (runs
+    made in two stores, e.g. on two machines: `oprl table --archive A --archive B`), with the reads the
+    table builders make."""
 
-    def __init__(self, path: Path):
-        try:
-            with gzip.open(path, "rt") as f:
-                body = json.load(f)
-        except FileNotFoundError:
-            raise ConfigError(f"--archive {path}: no such file") from None
-        except (OSError, EOFError, ValueError) as exc:
-            raise ConfigError(f"--archive {path}: not a readable oprl archive ({type(exc).__name__})") from None
-        if not isinstance(body, dict) or body.get("format") != FORMAT:
-            raise ConfigError(f"--archive {path}: not an oprl archive of format {FORMAT}")
-        self.path, self.env, self.budget = path, body["env"], body["budget"]
-        self.uri = f"archive:{path}"
-        self.exported_from, self.exported = body["exported from"], body["exported"]
-        self.records = {r["run_id"]: r for r in body["runs"]}
+    def __init__(self, paths: Path | Sequence[Path]):
+        self.paths = [paths] if isinstance(paths, Path) else list(paths)
+        bodies = [_read(path) for path in self.paths]
+        kinds = {(body["env"], body["budget"]) for body in bodies}
+        if len(kinds) > 1:
+            found = ", ".join(
+                f"{path} ({body['env']}, {body['budget']})" for path, body in zip(self.paths, bodies, strict=True)
+            )
+            raise ConfigError(f"--archive: archives of one env and budget only, got {found}")
+        self.env, self.budget = kinds.pop()
+        self.path = self.paths[0]
+        self.uri = "archive:" + ", ".join(map(str, self.paths))  # tables/report.py's Regenerate line splits it
+        self.sources = [(body["exported from"], body["exported"]) for body in bodies]
+        """(the store it was exported from, when) of each archive: the provenance of its tables."""
+        if len(bodies) == 1:  # one store behind it: the tables' MLflow links point there
+            self.exported_from = bodies[0]["exported from"]
+        self.records: dict[str, dict[str, Any]] = {}
+        for body in bodies:
+            for record in body["runs"]:
+                self.records.setdefault(record["run_id"], record)  # a run in two archives: the same export
 
     def find_experiment(self, name: str) -> str | None:
-        """The experiment id the runs had in the store they were exported from."""
+        """The experiment id the runs had in the store they were exported from (None: several stores)."""
         ids = {r["experiment_id"] for r in self.records.values()}
-        return ids.pop() if name == experiment_name(self.env) and len(ids) == 1 else None
+        one_store = len(self.sources) == 1
+        return ids.pop() if one_store and name == experiment_name(self.env) and len(ids) == 1 else None
 
     def search_runs(self, experiment: str, filter_string: str = "") -> list[Any]:
         if filter_string:
@@ -160,3 +170,17 @@ class Archive:
 
     def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]:
         return [(int(s), float(v)) for s, v in self.records[run_id]["histories"].get(key, [])]
+
+
+def _read(path: Path) -> dict[str, Any]:
+    """One archive's body, or a ConfigError naming the file and what is wrong with it."""
+    try:
+        with gzip.open(path, "rt") as f:
+            body = json.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"--archive {path}: no such file") from None
+    except (OSError, EOFError, ValueError) as exc:
+        raise ConfigError(f"--archive {path}: not a readable oprl archive ({type(exc).__name__})") from None
+    if not isinstance(body, dict) or body.get("format") != FORMAT:
+        raise ConfigError(f"--archive {path}: not an oprl archive of format {FORMAT}")
+    return body

@@ -81,7 +81,11 @@ def table(
     ] = None,
     tracking_uri: TrackingUri = None,
     archive: Annotated[
-        Path | None, typer.Option(help="Read the runs from this `oprl export` file instead of a tracking store.")
+        list[Path] | None,
+        typer.Option(
+            help="Read the runs from this `oprl export` file instead of a tracking store (repeatable: the runs "
+            "of several archives of one env and budget, e.g. made on two machines)."
+        ),
     ] = None,
     experiments: Annotated[Path | None, typer.Option(help="Experiments file \\[default: ./experiments.toml].")] = None,
     seeds: Annotated[
@@ -101,17 +105,17 @@ def table(
     from oprl_cli.tables import BUILDERS, builder, folder, latest_sweep, write
     from oprl_cli.tables.report import budget_line, without_missing
 
-    if archive is not None and tracking_uri is not None:
+    if archive and tracking_uri is not None:
         raise fail("--archive and --tracking-uri: give one source of runs, not both")
     try:
-        source = Archive(archive) if archive is not None else None
+        source = Archive(archive) if archive else None
     except ConfigError as exc:
         raise fail(str(exc)) from None
     if source is not None:
         if env not in (None, source.env):
-            raise fail(f"--env {env!r}: the archive {archive} holds runs of {source.env!r} only")
+            raise fail(f"--env {env!r}: the archive {source.path} holds runs of {source.env!r} only")
         if budget not in (None, source.budget):
-            raise fail(f"--budget {budget!r}: the archive {archive} holds runs of budget {source.budget!r} only")
+            raise fail(f"--budget {budget!r}: the archive {source.path} holds runs of budget {source.budget!r} only")
         env, budget = source.env, source.budget
     env = env or "delivery"
     envs = list(BUILDERS) if env == "all" else [env]

@@ -99,6 +99,14 @@ class Cell:
     def values(self, metric: str) -> list[float]:
         return [] if metric not in self.runs else [v for v in self.runs[metric].tolist() if not pd.isna(v)]
 
+    def median_run(self, metric: str) -> pd.Series:
+        """The run whose `metric` is nearest the median over this cell's runs (the lowest seed of a tie):
+        a typical run's trace for a table or figure, not an arbitrary seed's (issue 35)."""
+        values = self.runs[metric].astype(float)
+        distance = (values - values.median()).abs().fillna(float("inf"))
+        chosen: pd.Series = self.runs.assign(_distance=distance).sort_values(["_distance", "seed"]).iloc[0]
+        return chosen.drop("_distance")
+
 
 @dataclass
 class Collected:

@@ -244,6 +244,11 @@ class RunConfig:
     """Seeds torch, numpy and the environments."""
     total_steps: int = 60_000
     """Training budget in env steps."""
+    policy_start: int = 0
+    """Env steps before the policy's first update, whatever the scheme (0: the learner's own schedule from
+    the first step). Not in the paper: the control for OP-RL's `scheme.oprl.policy_waits` (issue 35), a
+    main-only run held back as long as OP-RL's first WeightUpdate holds its policy, so that what OP-RL
+    adds can be told apart from its late start."""
     n_envs: int = 1
     """Environments stepped in lock-step."""
     env_workers: int = 0
@@ -281,6 +286,7 @@ class RunConfig:
             require(value >= 1, name, f"must be >= 1, got {value}")
         require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
         require(self.fail_at_step >= 0, "fail_at_step", f"must be >= 0, got {self.fail_at_step}")
+        require(self.policy_start >= 0, "policy_start", f"must be >= 0, got {self.policy_start}")
         require(
             0 <= self.env_workers <= self.n_envs,
             "env_workers",
@@ -296,8 +302,10 @@ class RunConfig:
 
     @property
     def setting(self) -> str:
-        """The swept setting: the scheme's, or the discount factor for main-only (Fig. 6a)."""
-        return self.scheme.setting if self.scheme.name != "main" else f"gamma{self.gamma:g}"
+        """The swept setting: the scheme's, or the discount factor for main-only (Fig. 6a); a late policy
+        start (`policy_start`, the control of issue 35) is part of it: its runs are named apart."""
+        label = self.scheme.setting if self.scheme.name != "main" else f"gamma{self.gamma:g}"
+        return f"{label}-start{self.policy_start}" if self.policy_start else label
 
     @property
     def run_name(self) -> str:

@@ -34,8 +34,10 @@ class OPRLConfig:
     pairs (the paper's SGD-style fit); "lbfgs", full-batch L-BFGS (strong Wolfe line search) on every
     fitted pair for at most `weight_updates` iterations (`learning_rate` and `pair_batch` unused). Measured
     on the committed Doom buffer (results/doom/buffers/README.md): Adam stalls 13% above eq. (9)'s convex
-    reference; L-BFGS with `logit_bound` 4 ends 3% below it for one seed, 3% above for the other. Not in
-    the paper, which fixes eq. (9) but not its optimiser."""
+    reference from every start; L-BFGS with `logit_bound` 4 from uniform weights (`initial_main_weight`
+    1/d), 40 iterations, ends 1.5% below / 0.1% above it (Doom's `oprl-lbfgs` grid), from a random start
+    3% below for one seed, 3% above for the other. Not in the paper, which fixes eq. (9) but not its
+    optimiser."""
     hidden: tuple[int, ...] = (100, 50)
     """Hidden sizes: shaped like the policy net, with the action appended to the input (Appendix C)."""
     initial_main_weight: float = 0.0
@@ -148,6 +150,6 @@ class SchemeConfig:
             return f"{self.rule}-M{self.m:g}-delta{self.delta:g}"
         if self.name == "dynamic":
             return f"{self.rule}-delta{self.delta:g}"
-        if self.name == "oprl":
-            return f"M{self.oprl.capacity}-K{self.oprl.retain}"
+        if self.name == "oprl":  # the fit's optimiser when it is not the paper's SGD-style Adam (issue 35)
+            return f"M{self.oprl.capacity}-K{self.oprl.retain}" + ("-lbfgs" if self.oprl.optimizer == "lbfgs" else "")
         return "main"

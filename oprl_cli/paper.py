@@ -69,4 +69,5 @@ DOOM_BASELINE_CLAIMS: dict[tuple[str, str], str] = {
     ("fixed", "w0.6-0.2-0.2"): "only slightly better than main-only; fights, dies (Sec. VI-C.3)",
     ("fixed", "w0.4-0.2-0.4"): "even worse; collects medkits rather than fight (Sec. VI-C.3)",
     ("oprl", "M500-K150"): "84 kills, 29 clips, 10 medkits (Table III)",
+    ("oprl-lbfgs", "M500-K150-lbfgs"): "84 kills, 29 clips, 10 medkits (Table III; the paper's fit is not given)",
 }

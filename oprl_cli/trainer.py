@@ -219,6 +219,11 @@ class _Member:
     def active(self) -> bool:
         return self.error is None and self.env_steps < self.cfg.total_steps
 
+    def policy_may_learn(self) -> bool:
+        """The scheme's say (OP-RL holds the policy until its first WeightUpdate, Algorithm 1) and the
+        run's `policy_start` (env steps before any policy update: the control of issue 35)."""
+        return self.env_steps >= self.cfg.policy_start and self.scheme.policy_may_learn()
+
     def snapshot(self, learner: Learner, solo: bool) -> dict[str, Any]:
         self.check_parameters(learner)  # never save a diverged state as the latest checkpoint
         return {
@@ -352,7 +357,7 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
                     for mem in live:
                         if mem.active and mem.due > round_:
                             batch = learner.next_batch(mem.index)
-                            if mem.scheme.policy_may_learn():
+                            if mem.policy_may_learn():
                                 batches[mem.index] = batch
                     try:
                         results = learner.update(batches, schemes)

@@ -90,3 +90,27 @@ def test_speed_and_loss_histories_are_left_out_with_their_final_values_kept(tmp_
     assert archive.metric_history(rid, "perf/sps") == [] and archive.metric_history(rid, "train/loss") == []
     assert archive.records[rid]["metrics"]["perf/sps"] == 20.0
     assert archive.records[rid]["metrics"]["train/loss"] == pytest.approx(0.5 / 3)
+
+
+def test_several_archives_of_one_env_and_budget_read_as_one(tmp_path, store):
+    """Runs exported from two stores (two machines) make one table set: `oprl table --archive A --archive B`;
+    a run in both is read once; archives of another env or budget are refused in one line."""
+    tracker = Tracker(store)
+
+    def finished(name):
+        handle = tracker.start_run(experiment_name("delivery"), name, {"budget": "tiny", "config_hash": name}, {})
+        handle.log_metrics({"rollout/deliveries": 1.0}, 0)
+        handle.finish("FINISHED")
+
+    finished("first")
+    early, late = tmp_path / "early.json.gz", tmp_path / "late.json.gz"
+    export(tracker, "delivery", "tiny", early)
+    finished("second")
+    export(tracker, "delivery", "tiny", late)
+    merged = Archive([early, late])
+    assert sorted(r["run_name"] for r in merged.records.values()) == ["first", "second"]
+    assert len(merged.sources) == 2 and merged.uri == f"archive:{early}, {late}"
+    assert merged.find_experiment(experiment_name("delivery")) is None  # two stores: no single MLflow link
+    args = ["table", "--archive", str(early), "--archive", str(COMMITTED[0]), "--out", str(tmp_path / "out")]
+    assert "archives of one env and budget only" in flat(one_line_error(oprl(*args)))
+    assert not (tmp_path / "out").exists()

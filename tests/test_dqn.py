@@ -76,3 +76,15 @@ def test_same_seed_same_result():
         for x, y in zip(a.learner.q.state_dict().values(), c.learner.q.state_dict().values(), strict=True)
     )
     assert np.isfinite(a.evaluation.metrics["eval/balanced_return"])
+
+
+def test_policy_start_holds_every_update_back_until_that_env_step():
+    """`policy_start` (issue 35's control for OP-RL's late start): no update before it, then the learner's
+    own schedule: the Q-net of a run held back for its whole budget is its initial net."""
+    initial = build(tiny(seed=3, total_steps=1200))[2].q.state_dict()
+    held = train(tiny(seed=3, total_steps=1200, policy_start=1200)).learner.q.state_dict()
+    assert all(torch.equal(initial[k], v) for k, v in held.items())
+    late = train(tiny(seed=3, total_steps=1200, policy_start=600)).learner.q.state_dict()
+    early = train(tiny(seed=3, total_steps=1200)).learner.q.state_dict()
+    assert not all(torch.equal(initial[k], v) for k, v in late.items())
+    assert not all(torch.equal(early[k], v) for k, v in late.items())

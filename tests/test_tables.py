@@ -5,7 +5,7 @@ import pytest
 from conftest import flat, one_line_error, oprl, store_uri, tiny_experiments
 
 from oprl_cli import paper
-from oprl_cli.collect import MISSING
+from oprl_cli.collect import MISSING, Cell
 from oprl_cli.tables import delivery_tables, write
 from oprl_cli.tracking import Tracker
 
@@ -201,3 +201,38 @@ def test_an_archive_of_the_store_gives_the_same_tables_and_answers_its_reads(swe
     policy = archive.download_torch(rid, "policy.pt")
     assert all((policy[k] == v).all() for k, v in tracker.download_torch(rid, "policy.pt").items())
     assert archive.search_runs("oprl-doom") == []
+
+
+def test_the_trace_run_is_the_seed_nearest_the_median():
+    """Table II and Fig. 10 show a typical seed's trace (issue 35): nearest the median, the lowest seed of a
+    tie; a run without the metric is never chosen over one with it."""
+    per_seed = [4, 9, 7, 11, 10, 11, 11, 11, 11, float("nan")]  # median 11: seeds 3, 5, 6, 7, 8
+    runs = pd.DataFrame({"seed": range(10), "run_name": [f"s{i}" for i in range(10)], "deliveries": per_seed})
+    cell = Cell("oprl", "M300-K150", [], runs.sample(frac=1, random_state=0))
+    assert cell.median_run("deliveries")["run_name"] == "s3"
+    assert Cell("oprl", "x", [], runs.iloc[[0, 1, 2]]).median_run("deliveries")["seed"] == 2  # 4, 9, 7: median 7
+    assert "_distance" not in cell.median_run("deliveries")
+
+
+def test_doom_table3_sets_main_only_and_its_late_start_control_beside_op_rl():
+    """Table III's extra rows (issue 35): main-only at OP-RL's gamma and the control held back as long as
+    OP-RL's policy waits (grid main-late), each with its own runs; the other gammas stay out of it."""
+    from oprl_cli.collect import Collected
+    from oprl_cli.experiments import expand
+    from oprl_cli.tables.doom import doom_table3
+
+    configs = {}
+    for grid, cfg in expand("doom", "medium", seeds=1):
+        configs.setdefault((grid, cfg.setting), []).append(cfg)
+    kills = {"main": 3.0, "main-late": 20.0, "oprl": 39.0}
+    cells = {}
+    for (grid, setting), cfgs in configs.items():
+        runs = pd.DataFrame({"seed": [0], "kills": [kills.get(grid, 1.0)], "clips": [0.0], "medkits": [1.0]})
+        cells[(grid, setting)] = Cell(grid, setting, cfgs, runs if grid in kills else runs.iloc[0:0])
+    scripted = {"kills": [30.0], "clips": [6.0], "medkits": [13.0]}
+    table = doom_table3(Collected("doom", "medium", cells), scripted, 1).set_index("setting")
+    assert table.loc["OP-RL (M500-K150)", "kills"] == "39.00"
+    assert table.loc["main-only (gamma0.95; not in the paper's table)", "kills"] == "3.00"
+    control = table.loc["control: main-only, late start (gamma0.95-start60000; not in the paper's table)"]
+    assert control["kills"] == "20.00" and control["kills (paper)"] == MISSING
+    assert not any("gamma0.9;" in s or "gamma0.99" in s for s in table.index)

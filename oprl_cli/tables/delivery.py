@@ -73,14 +73,18 @@ def _count_charges(cfg: RunConfig, actions: list[int]) -> int:
 
 
 def delivery_table2(tracker: RunSource, col: Collected) -> tuple[pd.DataFrame, str | None]:
-    """Table II: OP-RL's learned weights at each delivery and charge of its greedy episode (the
-    lowest-seed OP-RL run), beside the paper's columns."""
+    """Table II: OP-RL's learned weights at each delivery and charge of its greedy episode, beside the
+    paper's columns. The run is the seed whose greedy deliveries are nearest the median over seeds
+    (`Cell.median_run`); its name and deliveries go into the table's title."""
     cells = [c for c in col.grid("oprl") if len(c.runs)]
     ours = pd.DataFrame(columns=["battery", "process", "w_c", "w_d"])
     run_name = None
     if cells:
-        run = cells[0].runs.sort_values("seed").iloc[0]
-        run_name = run["run_name"]
+        run = cells[0].median_run("deliveries")
+        run_name = (
+            f"{run['run_name']}: {float(run['deliveries']):g} deliveries; median over "
+            f"{len(cells[0].runs)} seeds {cells[0].runs['deliveries'].median():g}"
+        )
         trace = pd.read_csv(io.StringIO(tracker.download_text(run["run_id"], "eval_trace.csv")))
         trace = trace[trace["episode"] == 0]
         events = trace[(trace["r_deliveries"] > 0) | (trace["r_charges"] > 0)]

@@ -18,6 +18,13 @@ from oprl_cli.tables.report import TableSet, provenance, run_links
 from oprl_cli.tracking import RunSource
 
 DOOM_OBJECTIVES = ("kills", "clips", "medkits")
+OPRL_GRIDS = ("oprl", "oprl-lbfgs")
+"""OP-RL's grids: the paper's SGD-style Adam fit, and the L-BFGS fit that reaches eq. (9)'s optimum on the
+committed buffer (issue 35; experiments.toml)."""
+
+
+def _oprl_cells(col: Collected) -> list[Cell]:
+    return [cell for grid in OPRL_GRIDS for cell in col.grid(grid)]
 
 
 def _counts_row(
@@ -64,15 +71,21 @@ def doom_table3(col: Collected, scripted: dict[str, list[float]], episodes: int)
     for name, value in zip(DOOM_OBJECTIVES, paper.TABLE3_HUMAN, strict=True):
         row[f"{name} (paper)"] = str(value)
     rows.append(row)
-    for cell in col.grid("oprl"):
+    for cell in _oprl_cells(col):
         rows.append(_counts_row(f"OP-RL ({cell.setting})", cell, paper.TABLE3_OPRL))
+    # not in the paper's table: main-only at OP-RL's gamma, and the control held back as long as OP-RL's
+    # policy waits for its first WeightUpdate (grid main-late): what balancing adds beyond the late start
+    for grid, label in (("main", "main-only"), ("main-late", "control: main-only, late start")):
+        for cell in col.grid(grid):
+            if cell.configs[0].gamma == 0.95:
+                rows.append(_counts_row(f"{label} ({cell.setting}; not in the paper's table)", cell, None))
     return pd.DataFrame(rows)
 
 
 def doom_baselines(col: Collected) -> pd.DataFrame:
-    """Main-only gamma sweep, fixed weights and OP-RL: greedy counts (mean [95% bootstrap CI]) and the paper's claims."""
+    """Main-only gamma sweep, its late-start control, fixed weights and OP-RL: greedy counts (mean [95% bootstrap CI]) and the paper's claims."""
     rows = []
-    for grid in ("main", "fixed", "oprl"):
+    for grid in ("main", "main-late", "fixed", *OPRL_GRIDS):
         for cell in col.grid(grid):
             row = {"scheme": grid, "setting": cell.setting, "seeds": f"{len(cell.runs)}/{len(cell.configs)}"}
             row.update({name: fmt_interval(cell.values(name)) for name in DOOM_OBJECTIVES})
@@ -86,7 +99,7 @@ def doom_weights(tracker: RunSource, col: Collected) -> pd.DataFrame:
     """Per OP-RL run, the learned weights along its greedy episodes (issue 16's Doom targets: weights that
     are not constant, std >= 0.1 over the rewarded steps; w_km rising with health, as in Fig. 10)."""
     rows = []
-    for cell in col.grid("oprl"):
+    for cell in _oprl_cells(col):
         for _, run in cell.runs.sort_values("seed").iterrows():
             trace = pd.read_csv(io.StringIO(tracker.download_text(run["run_id"], "eval_trace.csv")))
             hit = trace[(trace[[f"r_{name}" for name in DOOM_OBJECTIVES]] > 0).any(axis=1)]
@@ -115,13 +128,16 @@ def plot_weights_vs_state(tracker: RunSource, col: Collected, path: Path) -> str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cells = [c for c in col.grid("oprl") if len(c.runs)]
+    cells = [c for c in _oprl_cells(col) if len(c.runs)]
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.8), sharey=True)
     caption = "no OP-RL run"
-    if cells:
-        run = cells[0].runs.sort_values("seed").iloc[0]
+    if cells:  # the last OP-RL grid with runs (the L-BFGS fit's, once it has some), its median seed by kills
+        run = cells[-1].median_run("kills")
         trace = pd.read_csv(io.StringIO(tracker.download_text(run["run_id"], "eval_trace.csv")))
-        caption = f"run {run['run_name']} ({run['run_id'][:8]}), {trace['episode'].nunique()} greedy episodes"
+        caption = (
+            f"run {run['run_name']} ({run['run_id'][:8]}; {float(run['kills']):g} kills, the median seed of "
+            f"{len(cells[-1].runs)}), {trace['episode'].nunique()} greedy episodes"
+        )
         for ax, name, title in zip(axes, DOOM_OBJECTIVES, ("(a) killing", "(b) clips", "(c) medkits"), strict=True):
             ax.scatter(trace["health"], trace[f"w_{name}"], s=3, c="0.8", label="every step")
             hit = trace[trace[f"r_{name}"] > 0]
@@ -146,12 +162,13 @@ def doom_tables(
     scripted = scripted_reference(next(iter(col.cells.values())).configs[0], episodes)
     tables = {
         "table3": (
-            "Table III: eqs. (11)-(12) per setting, the scripted reference agent and OP-RL "
-            "(greedy evaluation, mean [95% bootstrap CI] over seeds)",
+            "Table III: eqs. (11)-(12) per setting, the scripted reference agent, OP-RL, and main-only with its "
+            "late-start control (greedy evaluation, mean [95% bootstrap CI] over seeds)",
             doom_table3(col, scripted, episodes),
         ),
         "baselines": (
-            "Baselines: main-only gamma sweep, fixed weights [w_km, w_cc, w_cm], OP-RL (greedy evaluation)",
+            "Baselines: main-only gamma sweep and its late-start control, fixed weights [w_km, w_cc, w_cm], OP-RL "
+            "(greedy evaluation)",
             doom_baselines(col),
         ),
         "weights": (
@@ -162,21 +179,22 @@ def doom_tables(
     }
     out.mkdir(parents=True, exist_ok=True)
     plot_curves(
-        learning_curves(tracker, col.grid("main") + col.grid("oprl"), "rollout/kills"),
+        learning_curves(tracker, col.grid("main") + col.grid("main-late") + _oprl_cells(col), "rollout/kills"),
         "Fig. 8a: OP-RL vs main reward only",
         "kills per episode (training)",
         out / "fig8a.png",
     )
     plot_curves(
-        learning_curves(tracker, col.grid("fixed") + col.grid("oprl"), "rollout/kills"),
+        learning_curves(tracker, col.grid("fixed") + _oprl_cells(col), "rollout/kills"),
         "Fig. 8b: OP-RL vs fixed weights",
         "kills per episode (training)",
         out / "fig8b.png",
     )
     fig10 = plot_weights_vs_state(tracker, col, out / "fig10.png")
-    balanced = plot_balancer(tracker, col.grid("oprl"), out / "balancer.png", "kills", "health")
+    balanced = plot_balancer(tracker, _oprl_cells(col), out / "balancer.png", "kills", "health")
     figures = {
-        "fig8a.png": "Fig. 8a: training kills per episode, OP-RL vs main-only gammas (mean and 95% bootstrap band over seeds)",
+        "fig8a.png": "Fig. 8a: training kills per episode, OP-RL vs main-only gammas and the late-start control "
+        "(mean and 95% bootstrap band over seeds)",
         "fig8b.png": "Fig. 8b: training kills per episode, OP-RL vs fixed weights",
         "fig10.png": "Fig. 10 analogue: OP-RL's weights against health (colour: ammo) at kills, clips and medkits; "
         + fig10,

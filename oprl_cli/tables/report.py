@@ -64,11 +64,11 @@ def provenance(tracker: RunSource, col: Collected) -> dict[str, str]:
         }
     )
     seeds = sorted({int(s) for c in col.cells.values() for s in c.runs["seed"]} if col.cells else set())
-    exported = getattr(tracker, "exported", None)  # an archive (oprl_cli/archive.py): its tables are reproducible
-    exported_from = getattr(tracker, "exported_from", None)
+    sources = getattr(tracker, "sources", None)  # archives (oprl_cli/archive.py): their tables are reproducible
+    exported = ", ".join(at for _, at in sources) if sources else None
     return {
         "tracking store": tracker.uri,
-        **({"exported from": f"{exported_from} at {exported}"} if exported else {}),
+        **({"exported from": "; ".join(f"{store} at {at}" for store, at in sources)} if sources else {}),
         "budget": col.budget,
         "latest sweep run": sweep.info.run_id if sweep else MISSING,
         "git commits of the runs": ", ".join(commits) or MISSING,
@@ -109,7 +109,9 @@ def write(ts: TableSet, out: Path, fmt: str) -> list[Path]:
         files.append(path)
     source = ts.provenance["tracking store"]
     flag = (
-        f"--archive {source.removeprefix('archive:')}" if source.startswith("archive:") else f"--tracking-uri {source}"
+        " ".join(f"--archive {path}" for path in source.removeprefix("archive:").split(", "))
+        if source.startswith("archive:")
+        else f"--tracking-uri {source}"
     )
     lines = [
         f"# {ts.env}: tables and figures ({ts.budget} budget)",
