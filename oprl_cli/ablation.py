@@ -23,11 +23,20 @@ from oprl_cli.stats import fmt_interval
 from oprl_cli.tracking import RunSource
 
 LOW_BATTERY = 9
+REFERENCE_TOLERANCE = 0.02
+"""Issue 35's target: the net's eq. (9) loss at the fit's end within 2% of the convex reference, or below it."""
 """Table II's "charging at low battery": a charge taken with at most this much battery left."""
 
 
 def _history_max(tracker: RunSource, run_id: str, key: str) -> float:
     return max((value for _, value in tracker.metric_history(run_id, key)), default=float("nan"))
+
+
+def _share_near_reference(tracker: RunSource, run_id: str) -> float:
+    """Share of the run's WeightUpdates whose fit ended within REFERENCE_TOLERANCE of eq. (9)'s convex
+    reference, or below it (`balancer/reference_gap_rel`; NaN for runs made before it was logged)."""
+    gaps = [value for _, value in tracker.metric_history(run_id, "balancer/reference_gap_rel")]
+    return float(np.mean([gap <= REFERENCE_TOLERANCE for gap in gaps])) if gaps else math.nan
 
 
 def _greedy_charge_weights(tracker: RunSource, run_id: str, capacity: int) -> tuple[float, float, float]:
@@ -71,13 +80,14 @@ def paper_row() -> dict[str, object]:
         f"w_c at charges, battery <= {LOW_BATTERY}": f"{np.mean(low):.2f}" if low else MISSING,
         "w_c at charges, full battery": f"{np.mean(full):.2f}" if full else MISSING,
         "largest logit gap": MISSING,
+        "fits within 2% of eq. (9)'s optimum": MISSING,
     }
 
 
 def ablation_table(tracker: RunSource, col: Collected) -> pd.DataFrame:
-    """One row per ablation grid: greedy deliveries and charges, the weights at greedy charges, and the
-    largest logit gap over training (mean [95% bootstrap CI] over seeds); last, the paper's OP-RL
-    (`paper_row`) for reference."""
+    """One row per ablation grid: greedy deliveries and charges, the weights at greedy charges, the
+    largest logit gap over training and the share of WeightUpdates whose fit reached eq. (9)'s convex
+    reference (mean [95% bootstrap CI] over seeds); last, the paper's OP-RL (`paper_row`) for reference."""
     rows: list[dict[str, object]] = []
     for cell in col.cells.values():
         ids = list(cell.runs["run_id"]) if len(cell.runs) else []
@@ -93,6 +103,7 @@ def ablation_table(tracker: RunSource, col: Collected) -> pd.DataFrame:
                 f"w_c at charges, battery <= {LOW_BATTERY}": _fmt([w[1] for w in weights]),
                 "w_c at charges, full battery": _fmt([w[2] for w in weights]),
                 "largest logit gap": _fmt([_history_max(tracker, r, "balancer/logit_gap_max") for r in ids]),
+                "fits within 2% of eq. (9)'s optimum": _fmt([_share_near_reference(tracker, r) for r in ids]),
             }
         )
     return pd.DataFrame([*rows, paper_row()])

@@ -150,10 +150,16 @@ def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure
         "logit-bound",
         "absolute-clause",
         "pareto-only-clause",
+        "lbfgs",
         "the paper (Table II)",
     ]
     # all-fixes is the baselines' OP-RL grid: its run is the one the baseline sweep made
-    assert table["seeds"].tolist() == [1, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, MISSING]
+    assert table["seeds"].tolist() == [1, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, MISSING]
+    # each WeightUpdate logged its fit's gap to eq. (9)'s convex reference: a share of them in [0, 1]
+    share = table.loc["all-fixes", "fits within 2% of eq. (9)'s optimum"]
+    assert (
+        0 <= float(share) <= 1 and table.loc["the paper (Table II)", "fits within 2% of eq. (9)'s optimum"] == MISSING
+    )
     # the paper's row, from Table II's trajectory: 11 deliveries, 5 charges, w_c 0.98, 0.94, 0.92, 0.86 at
     # its charges with battery 5, 7, 5, 8 (the fifth, 0.78 at battery 15, is neither low nor full: all five
     # average 0.90)
