@@ -52,13 +52,24 @@ def test_bins_apart_the_auxiliary_weight_goes_to_each_bins_own_optimum():
     assert ref.loss == pytest.approx((softplus(-1.0) + softplus(-2.0) + softplus(-1.0)) / 3, abs=1e-9)
 
 
-def test_a_tie_counts_as_wrong_and_a_row_rewarding_two_objectives_has_no_reference():
+def test_a_tie_counts_as_wrong():
     """One pair whose two trajectories collect the same: margin 0 at any weights, loss log 2, accuracy 0."""
     rewards, offsets = np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([0, 1, 2])
     ref = reference_optimum(rewards, offsets, np.zeros(2, np.int64), 1, np.array([[0, 1]]))
     assert ref.loss == pytest.approx(math.log(2)) and ref.accuracy == 0.0
-    both = np.array([[1.0, 1.0], [0.0, 1.0]])
-    assert reference_optimum(both, offsets, np.zeros(2, np.int64), 1, np.array([[0, 1]])) is None
+
+
+def test_a_step_rewarding_two_objectives_keeps_its_weights_on_one_simplex():
+    """A > B: A's one step rewards both objectives (1, 1), B collects nothing. Free weights would take the
+    margin to 2; on the step's simplex w_0 + w_1 <= 1 it is 1, so the optimum is softplus(-1). A step
+    rewarding one objective elsewhere keeps its own free weight: C's main step (2, 0) against B reaches
+    w = 1, margin 2, independently of A's step."""
+    rewards = np.array([[1.0, 1.0], [2.0, 0.0]])
+    offsets = np.array([0, 1, 1, 2])  # A: row 0; B: no rows; C: row 1
+    ref = reference_optimum(rewards, offsets, np.zeros(2, np.int64), 1, np.array([[0, 1], [2, 1]]))
+    assert ref.loss == pytest.approx((softplus(-1.0) + softplus(-2.0)) / 2, abs=1e-7)
+    assert ref.weights[0, 0] == pytest.approx(1.0, abs=1e-6) and np.isnan(ref.weights[1, 0])
+    assert ref.accuracy == 1.0
 
 
 def test_the_loss_and_its_slope_are_eq_9_with_label_noise():

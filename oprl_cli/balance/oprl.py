@@ -151,7 +151,7 @@ class OPRL(RewardScheme):
         else:
             bins, n_bins = diagnostics.state_bins(diagnostics.feature_values(packed, self.feature), self.feature), BINS
         ref = reference_optimum(rewards, packed.offsets, bins, n_bins, fitted, self.cfg.label_noise)
-        if ref is None:  # a row rewards two objectives: no convex reference (module docstring)
+        if ref is None:  # no ordered pair: no reference
             return {}
         return diagnostics.reference_metrics(ref, net_loss, self.feature, self.info.objective_names)
 

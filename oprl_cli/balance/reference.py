@@ -14,8 +14,11 @@ action), so a net at eq. (9)'s optimum scores this or lower; one that scores hig
 (a saturated softmax, a stalled fit). With label noise the loss is no longer convex in the margin: the
 value found is then a local minimum, not a bound.
 
-Where a rewarding step rewards two objectives at once their weights share the step's simplex and the
-relaxation above no longer holds: `reference_optimum` says so by returning None.
+Where a rewarding step rewards several objectives S at once (a kill and a pickup in one Doom step),
+their weights share that step's simplex: such steps get weights of their own per (S, bin), one per
+objective of S, with sum_{i in S} w[S, b, i] <= 1 (the softmax's sum over S, reached as the others go to
+0). Returns stay linear and the constraints linear, so eq. (9) stays convex; SLSQP solves it then
+(L-BFGS-B takes bounds only). `Reference.weights` reports the one-objective groups.
 """
 
 from __future__ import annotations
@@ -38,9 +41,24 @@ class Reference(NamedTuple):
     """[objectives, bins]: the optimal weights; nan where an objective is never rewarded in a bin."""
 
 
-def separable(rewards: np.ndarray) -> bool:
-    """Every rewarding row rewards exactly one objective (the condition under which the reference holds)."""
-    return bool(np.all((rewards != 0).sum(axis=1) <= 1))
+def columns(rewards: np.ndarray, bins: np.ndarray, n_bins: int) -> tuple[np.ndarray, list[list[int]]]:
+    """[rows, objectives]: the weight each row's reward of each objective is multiplied by (-1: none),
+    and the groups of columns whose weights share a step's simplex. Columns i * n_bins + b are the
+    one-objective groups (objective i rewarded alone in bin b); after them, for each (set S of objectives
+    rewarded together, bin b) in order of first appearance, one column per objective of S."""
+    d = rewards.shape[1]
+    hit = rewards != 0
+    col = np.where(hit, np.arange(d)[None, :] * n_bins + bins[:, None], -1)
+    shared: dict[tuple[int, tuple[int, ...]], list[int]] = {}
+    next_col = d * n_bins
+    for row in np.flatnonzero(hit.sum(axis=1) > 1):
+        objectives = tuple(int(i) for i in np.flatnonzero(hit[row]))
+        key = (int(bins[row]), objectives)
+        if key not in shared:
+            shared[key] = list(range(next_col, next_col + len(objectives)))
+            next_col += len(objectives)
+        col[row, list(objectives)] = shared[key]
+    return col, list(shared.values())
 
 
 def collected(rewards: np.ndarray, offsets: np.ndarray, bins: np.ndarray, n_bins: int) -> np.ndarray:
@@ -51,6 +69,17 @@ def collected(rewards: np.ndarray, offsets: np.ndarray, bins: np.ndarray, n_bins
     out = np.zeros((n, d, n_bins))
     for i in range(d):
         np.add.at(out[:, i], (owner, bins), rewards[:, i])
+    return out
+
+
+def collected_by_column(rewards: np.ndarray, offsets: np.ndarray, col: np.ndarray, n_cols: int) -> np.ndarray:
+    """[trajectories, columns]: the reward each trajectory collected under each weight of the reference
+    (`col` from `columns`)."""
+    n = len(offsets) - 1
+    owner = np.repeat(np.arange(n), np.diff(offsets))
+    out = np.zeros((n, n_cols))
+    rows, objectives = np.nonzero(col >= 0)
+    np.add.at(out, (owner[rows], col[rows, objectives]), rewards[rows, objectives])
     return out
 
 
@@ -74,28 +103,40 @@ def reference_optimum(
     label_noise: float = 0.0,
 ) -> Reference | None:
     """The convex reference on a buffer's rewarding rows (`rewards` [rows, objectives], `bins` [rows] the
-    state bin of each row) and its ordered pairs ([P, 2], better first). None when a row rewards two
-    objectives at once or there is no pair."""
-    if not len(pairs) or not separable(rewards):
+    state bin of each row) and its ordered pairs ([P, 2], better first). None when there is no pair."""
+    if not len(pairs):
         return None
-    c = collected(rewards, offsets, bins, n_bins)
-    d = c.shape[1]
-    diff = (c[pairs[:, 0]] - c[pairs[:, 1]]).reshape(len(pairs), d * n_bins)  # margin = diff @ w
-    rewarded = np.zeros((d, n_bins), bool)
-    for i in range(d):
-        rewarded[i] = np.bincount(bins[rewards[:, i] != 0], minlength=n_bins)[:n_bins] > 0
-    free = np.flatnonzero(rewarded.reshape(-1))  # a group never rewarded adds nothing to any return
-    a = diff[:, free]
+    d = rewards.shape[1]
+    col, simplices = columns(rewards, bins, n_bins)
+    n_cols = d * n_bins + sum(len(group) for group in simplices)
+    c = collected_by_column(rewards, offsets, col, n_cols)
+    free = np.flatnonzero(np.bincount(col[col >= 0], minlength=n_cols) > 0)  # a weight never used adds nothing
+    a = (c[pairs[:, 0]] - c[pairs[:, 1]])[:, free]  # margin = a @ w
+    position = {int(k): j for j, k in enumerate(free)}
 
     def objective(w: np.ndarray) -> tuple[float, np.ndarray]:
         loss, slope = bt_loss(a @ w, label_noise)
         return loss, a.T @ slope
 
-    solved = minimize(
-        objective, np.full(len(free), 0.5), jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * len(free),
-        options={"maxiter": 1000, "ftol": 1e-12, "gtol": 1e-9},
-    )  # fmt: skip
-    w = np.full(d * n_bins, np.nan)
+    bounds = [(0.0, 1.0)] * len(free)
+    start = np.full(len(free), 0.5)
+    if not simplices:
+        solved = minimize(
+            objective, start, jac=True, method="L-BFGS-B", bounds=bounds,
+            options={"maxiter": 1000, "ftol": 1e-12, "gtol": 1e-9},
+        )  # fmt: skip
+    else:
+        rows = np.zeros((len(simplices), len(free)))
+        for g, group in enumerate(simplices):
+            rows[g, [position[k] for k in group]] = 1.0
+        start[[position[k] for group in simplices for k in group]] = 0.0  # feasible: 0.5 * |S| may exceed 1
+        constraint = {"type": "ineq", "fun": lambda w: 1.0 - rows @ w, "jac": lambda w: -rows}
+        solved = minimize(
+            objective, start, jac=True, method="SLSQP", bounds=bounds, constraints=[constraint],
+            options={"maxiter": 1000, "ftol": 1e-12},
+        )  # fmt: skip
+    w = np.full(n_cols, np.nan)
     w[free] = solved.x
     margins = a @ solved.x
-    return Reference(float(bt_loss(margins, label_noise)[0]), float(np.mean(margins > 0)), w.reshape(d, n_bins))
+    weights = w[: d * n_bins].reshape(d, n_bins)
+    return Reference(float(bt_loss(margins, label_noise)[0]), float(np.mean(margins > 0)), weights)
