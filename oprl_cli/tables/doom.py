@@ -75,9 +75,10 @@ def doom_table3(col: Collected, scripted: dict[str, list[float]], episodes: int)
         rows.append(_counts_row(f"OP-RL ({cell.setting})", cell, paper.TABLE3_OPRL))
     # not in the paper's table: main-only at OP-RL's gamma, and the control held back as long as OP-RL's
     # policy waits for its first WeightUpdate (grid main-late): what balancing adds beyond the late start
+    gammas = {cell.configs[0].gamma for cell in _oprl_cells(col)}
     for grid, label in (("main", "main-only"), ("main-late", "control: main-only, late start")):
         for cell in col.grid(grid):
-            if cell.configs[0].gamma == 0.95:
+            if cell.configs[0].gamma in gammas:
                 rows.append(_counts_row(f"{label} ({cell.setting}; not in the paper's table)", cell, None))
     return pd.DataFrame(rows)
 
