@@ -48,7 +48,7 @@ def columns(rewards: np.ndarray, bins: np.ndarray, n_bins: int) -> tuple[np.ndar
     rewarded together, bin b) in order of first appearance, one column per objective of S."""
     d = rewards.shape[1]
     hit = rewards != 0
-    col = np.where(hit, np.arange(d)[None, :] * n_bins + bins[:, None], -1)
+    col = _plain_columns(rewards, bins, n_bins)
     shared: dict[tuple[int, tuple[int, ...]], list[int]] = {}
     next_col = d * n_bins
     for row in np.flatnonzero(hit.sum(axis=1) > 1):
@@ -61,15 +61,17 @@ def columns(rewards: np.ndarray, bins: np.ndarray, n_bins: int) -> tuple[np.ndar
     return col, list(shared.values())
 
 
+def _plain_columns(rewards: np.ndarray, bins: np.ndarray, n_bins: int) -> np.ndarray:
+    """[rows, objectives]: column i * n_bins + b for each reward of objective i in bin b (-1: none)."""
+    return np.where(rewards != 0, np.arange(rewards.shape[1])[None, :] * n_bins + bins[:, None], -1)
+
+
 def collected(rewards: np.ndarray, offsets: np.ndarray, bins: np.ndarray, n_bins: int) -> np.ndarray:
     """[trajectories, objectives, bins]: the reward of each objective each trajectory collected in each bin
-    (trajectory j's rows are offsets[j]:offsets[j+1])."""
-    n, d = len(offsets) - 1, rewards.shape[1]
-    owner = np.repeat(np.arange(n), np.diff(offsets))
-    out = np.zeros((n, d, n_bins))
-    for i in range(d):
-        np.add.at(out[:, i], (owner, bins), rewards[:, i])
-    return out
+    (trajectory j's rows are offsets[j]:offsets[j+1]), whatever else its steps rewarded."""
+    d = rewards.shape[1]
+    by_column = collected_by_column(rewards, offsets, _plain_columns(rewards, bins, n_bins), d * n_bins)
+    return by_column.reshape(len(offsets) - 1, d, n_bins)
 
 
 def collected_by_column(rewards: np.ndarray, offsets: np.ndarray, col: np.ndarray, n_cols: int) -> np.ndarray:
