@@ -120,7 +120,7 @@ def train(
         raise fail(str(exc)) from None
 
     from oprl_cli.runner import execute
-    from oprl_cli.stops import Diverged, Interrupted
+    from oprl_cli.stops import Diverged, EnvWorkerDied, Interrupted
 
     command = shlex.join(["oprl", *sys.argv[1:]])
     with _train_progress(cfg.run_name, cfg.total_steps) as (progress, notify):
@@ -139,6 +139,11 @@ def train(
             ) from None
         except Diverged as exc:
             raise fail(f"{exc}; the run is marked FAILED, its last good checkpoint kept", 1) from None
+        except EnvWorkerDied as exc:
+            again = shlex.join(["oprl", "train", "--resume", exc.run_id or "RUN_ID", "--tracking-uri", tracker.uri])
+            raise fail(
+                f"{exc}; run {exc.run_id} marked FAILED, its last checkpoint kept; resume with: {again}", 1
+            ) from None
         except ConfigError as exc:
             raise fail(str(exc)) from None
     _summary(cfg, outcome)

@@ -21,7 +21,7 @@ from oprl_cli.balance import has_network
 from oprl_cli.config import CheckpointConfig, ConfigError, RunConfig, from_toml
 from oprl_cli.evaluation import EvalResult, evaluate
 from oprl_cli.registry import check_config, make_checked, probe
-from oprl_cli.stops import Interrupted
+from oprl_cli.stops import EnvWorkerDied, Interrupted
 from oprl_cli.tracking import PARENT_TAG, PROCESS_DIED, RunHandle, Tracker
 from oprl_cli.trainer import MemberSpec, ProgressFn, TrainResult, build, train_population
 
@@ -334,9 +334,14 @@ def _finish_run(cfg: RunConfig, handle: RunHandle, ckpt: RunCheckpointer, result
 
 
 def _fail(handle: RunHandle, exc: BaseException) -> None:
-    """Points after the newest checkpoint are not sent (a resume would log them again); the error is tagged."""
+    """Points after the newest checkpoint are not sent (a resume would log them again); the error is tagged.
+    A run whose env worker died is tagged as a process death too: `--resume` and a sweep rerun continue it."""
     handle.drop_pending()
-    handle.set_tags({"error": f"{type(exc).__name__}: {exc}"})
+    tags = {"error": f"{type(exc).__name__}: {exc}"}
+    if isinstance(exc, EnvWorkerDied):
+        exc.run_id = handle.run_id
+        tags[PROCESS_DIED] = "true"
+    handle.set_tags(tags)
     handle.finish("FAILED")
 
 

@@ -1,5 +1,6 @@
 """How the training loop stops early: SIGINT/SIGTERM requests it checks once per iteration
-(`Interrupted` after a checkpoint), and `Diverged` when a loss becomes non-finite."""
+(`Interrupted` after a checkpoint), `Diverged` when a loss becomes non-finite, and `EnvWorkerDied` when a
+process stepping a member's envs is gone."""
 
 from __future__ import annotations
 
@@ -17,6 +18,15 @@ class Interrupted(KeyboardInterrupt):
     def __init__(self, signame: str, env_steps: int, saved: bool):
         super().__init__(f"{signame} at env step {env_steps}")
         self.signame, self.env_steps, self.saved = signame, env_steps, saved
+        self.run_id: str | None = None  # filled in by the runner
+
+
+class EnvWorkerDied(RuntimeError):
+    """An env worker process died, or its envs failed (a ViZDoom engine killed, say): the member's run ends
+    FAILED, tagged as a process death, so `--resume` and a sweep rerun continue it from its last checkpoint."""
+
+    def __init__(self, message: str):
+        super().__init__(message)
         self.run_id: str | None = None  # filled in by the runner
 
 

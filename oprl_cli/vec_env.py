@@ -8,16 +8,18 @@ from the real next state (SB3 issue #633) and no extra reset step is ever taken.
 from __future__ import annotations
 
 import multiprocessing as mp
+import multiprocessing.connection
 import os
 import pickle
 import signal
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, NoReturn
 
 import gymnasium as gym
 import numpy as np
 
 from oprl_cli import obs as obs_util
+from oprl_cli.stops import EnvWorkerDied
 
 
 def _step_and_reset(env: gym.Env, action: Any) -> tuple[Any, Any, Any, bool, bool, int]:
@@ -115,22 +117,61 @@ class SyncVecEnv:
             env.close()
 
 
+class _Failure(NamedTuple):
+    """A worker's reply when its envs raised (one line: the trainer ends the run with it)."""
+
+    message: str
+
+
+def _no_fd_for_engines() -> None:
+    """Every fd of this process past stderr becomes close-on-exec, so the engine processes its envs start
+    (ViZDoom forks and execs one per env) inherit none: not the pipe to the trainer, whose end-of-file
+    would otherwise never come, nor the write end of this worker's sentinel, which would otherwise never
+    fire while an orphaned engine lives (issue 38: the trainer blocked for good on a dead worker)."""
+    folder = "/proc/self/fd" if os.path.isdir("/proc/self/fd") else "/dev/fd"
+    for name in os.listdir(folder):
+        fd = int(name)
+        if fd > 2:
+            try:
+                os.set_inheritable(fd, False)
+            except OSError:  # the listing's own fd, closed by now
+                pass
+
+
 def _worker(remote, parent_remote, cfg, indices: list[int], cpu: int | None) -> None:
-    """A worker process: pinned to `cpu` (engine processes it starts inherit the pin), steps its envs."""
+    """A worker process: pinned to `cpu` (engine processes it starts inherit the pin), steps its envs.
+
+    It leads its own process group, which its engines join: the trainer kills what is left of that group
+    when the worker is gone (`ProcVecEnv._reap`), and a signal to the trainer's group (Ctrl-C, `timeout`)
+    reaches the trainer alone, which stops at a consistent step and closes its workers. A SIGTERM sent to
+    the worker itself closes its envs (their engines with them) and ends it, after the reply in flight."""
     import torch
 
     parent_remote.close()
+    os.setpgid(0, 0)
+    _no_fd_for_engines()
     # ARCHITECTURE.md, Measured facts: with env workers, two torch threads collapsed throughput
     torch.set_num_threads(1)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the trainer handles it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the trainer's to handle
+    state = {"busy": False, "stop": False}
+
+    def on_sigterm(signum: int, frame: Any) -> None:
+        if state["busy"]:
+            state["stop"] = True  # answer the command in hand first: the trainer is not left mid-step
+        else:
+            raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
     from oprl_cli.registry import make_env
 
-    venv = SyncVecEnv([lambda: make_env(cfg)] * len(indices))
+    venv: SyncVecEnv | None = None
     try:
-        while True:
+        venv = SyncVecEnv([lambda: make_env(cfg)] * len(indices))
+        while not state["stop"]:
             command, data = remote.recv()
+            state["busy"] = True
             if command == "reset":
                 # the indices are contiguous: local env j is env indices[0] + j, seeded seed + that index
                 remote.send(venv.reset(seed=data + indices[0]))
@@ -141,10 +182,21 @@ def _worker(remote, parent_remote, cfg, indices: list[int], cpu: int | None) -> 
                 remote.send(step._replace(final_obs=(ended, obs_util.index(step.final_obs, ended))))
             elif command == "close":
                 break
-    except (EOFError, KeyboardInterrupt):
-        pass
+            state["busy"] = False
+    except (EOFError, KeyboardInterrupt, BrokenPipeError):
+        pass  # the trainer is gone
+    except Exception as exc:  # noqa: BLE001 -- an env failed (an engine died): the trainer ends the run
+        first = (str(exc).strip().splitlines() or [""])[0].rstrip(".")
+        try:
+            remote.send(_Failure(f"{type(exc).__name__}: {first}" if first else type(exc).__name__))
+        except OSError:
+            pass
     finally:
-        venv.close()
+        if venv is not None:
+            try:
+                venv.close()
+            except Exception:  # noqa: BLE001 -- an env whose engine is already dead may fail to close
+                pass
         remote.close()
 
 
@@ -181,17 +233,66 @@ class ProcVecEnv:
         """Env worker processes of this vector env that are alive (`perf/env_workers`)."""
         return sum(proc.is_alive() for proc in self.procs)
 
+    def _send(self, w: int, message: tuple[str, Any]) -> None:
+        try:
+            self.remotes[w].send(message)
+        except OSError:  # a broken pipe: the worker is gone
+            self._died(w)
+
+    def _recv(self, w: int) -> Any:
+        """Worker w's reply; never a wait on the pipe alone: its sentinel fires when it exits (its engines
+        hold neither, `_no_fd_for_engines`), and a dead worker raises `EnvWorkerDied` (issue 38)."""
+        remote = self.remotes[w]
+        ready = mp.connection.wait([remote, self.procs[w].sentinel])
+        if remote in ready:  # a reply sent just before the worker exited is still read
+            try:
+                reply = remote.recv()
+            except (EOFError, OSError):
+                self._died(w)
+            if isinstance(reply, _Failure):
+                self._reap(w)
+                raise EnvWorkerDied(f"env worker {w} (pid {self.procs[w].pid}): {reply.message}")
+            return reply
+        self._died(w)
+
+    def _died(self, w: int) -> NoReturn:
+        proc = self.procs[w]
+        proc.join(timeout=5)
+        self._reap(w)
+        code = proc.exitcode
+        how = (
+            "is still running"
+            if code is None
+            else f"was killed by {signal.Signals(-code).name}"
+            if code < 0
+            else f"exited with code {code}"
+        )
+        raise EnvWorkerDied(f"env worker {w} (pid {proc.pid}) {how}")
+
+    def _reap(self, w: int) -> None:
+        """SIGKILL what is left of worker w's process group (its engines: they ignore SIGTERM)."""
+        proc = self.procs[w]
+        if proc.pid is None:  # never started
+            return
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=5)
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):  # nothing left of the group
+            pass
+
     def reset(self, seed: int) -> tuple[Any, list[dict[str, Any]]]:
-        for remote in self.remotes:
-            remote.send(("reset", seed))
-        parts = [remote.recv() for remote in self.remotes]
+        for w in range(len(self.remotes)):
+            self._send(w, ("reset", seed))
+        parts = [self._recv(w) for w in range(len(self.remotes))]
         return obs_util.concat([o for o, _ in parts]), [i for _, infos in parts for i in infos]
 
     def step(self, actions: np.ndarray) -> StepBatch:
         bounds = self.bounds
-        for w, remote in enumerate(self.remotes):
-            remote.send(("step", actions[bounds[w] : bounds[w + 1]]))
-        parts = [remote.recv() for remote in self.remotes]
+        for w in range(len(self.remotes)):
+            self._send(w, ("step", actions[bounds[w] : bounds[w + 1]]))
+        parts = [self._recv(w) for w in range(len(self.remotes))]
         obs = obs_util.concat([p.obs for p in parts])
         final = obs_util.tree_map(np.copy, obs)
         for start, p in zip(self.bounds, parts, strict=False):
@@ -219,15 +320,15 @@ class ProcVecEnv:
         return False
 
     def close(self) -> None:
+        """Each worker closes its envs and exits; whatever is left of its group after 10 s is killed."""
         for remote in self.remotes:
             try:
                 remote.send(("close", None))
-            except (BrokenPipeError, OSError):
+            except OSError:
                 pass
-        for proc in self.procs:
+        for w, proc in enumerate(self.procs):
             proc.join(timeout=10)
-            if proc.is_alive():
-                proc.terminate()
+            self._reap(w)
         for remote in self.remotes:
             remote.close()
 

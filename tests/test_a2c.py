@@ -1,6 +1,9 @@
 """A2C (Sec. VI-C.1) through the one trainer: n-step returns, truncation bootstrap, determinism, and the
 pinned env workers; learnability is in tests/slow/test_learnability.py."""
 
+import os
+import signal
+
 import numpy as np
 import pytest
 import torch
@@ -9,6 +12,7 @@ from conftest import EXPERIMENTS, tiny
 from oprl_cli.experiments import resolve
 from oprl_cli.learners.a2c import n_step_returns
 from oprl_cli.registry import make_env
+from oprl_cli.stops import EnvWorkerDied
 from oprl_cli.trainer import build, train
 from oprl_cli.vec_env import ProcVecEnv, StepBatch, SyncVecEnv
 
@@ -99,3 +103,23 @@ def test_worker_processes_give_the_same_steps_as_one_process(env):
     assert all(_equal(x, y) for x, y in zip(sync, procs, strict=True))
     ended = sum(int(s[2].sum() + s[3].sum()) for s in sync[1:])
     assert ended > 0  # autoreset and final_obs were exercised
+
+
+def test_a_dead_or_failing_env_worker_raises_env_worker_died_and_its_group_is_reaped():
+    cfg = tiny(n_envs=4, env_workers=2)
+    venv = ProcVecEnv(cfg, cfg.n_envs, 2)
+    venv.reset(seed=0)
+    first, second = venv.procs
+    assert os.getpgid(first.pid) == first.pid  # each worker leads its own group (its engines join it)
+    os.kill(first.pid, signal.SIGKILL)
+    with pytest.raises(EnvWorkerDied, match=rf"env worker 0 \(pid {first.pid}\) was killed by SIGKILL"):
+        venv.step(np.zeros(4, np.int64))
+    venv.close()
+    assert not first.is_alive() and not second.is_alive()
+    # an env that raises: the worker's reply is the error, in one line, and the worker ends
+    venv = ProcVecEnv(cfg, cfg.n_envs, 1)
+    venv.reset(seed=0)
+    with pytest.raises(EnvWorkerDied, match=r"^env worker 0 \(pid \d+\): \w+Error: [^\n]+$"):
+        venv.step(np.full(4, 99))  # an action the game does not have
+    venv.close()
+    assert not venv.procs[0].is_alive()
