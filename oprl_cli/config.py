@@ -256,10 +256,10 @@ class RunConfig:
     eval_episodes: int = 1
     """Greedy evaluation episodes at the end of training (the delivery game is deterministic)."""
     torch_threads: int = 1
-    """torch intra-op threads of the learner (operational: not in the config hash). Sweeps cap it at the
-    CPUs each child has (one when children run in parallel). Doom sets 2: the update runs while the env
-    workers wait, so a second thread is free then (issue 8: 1,244 -> 1,621 env steps/s with GOMP_SPINCOUNT
-    lowered in oprl_cli/__init__.py)."""
+    """torch intra-op threads of the learner (operational: not in the config hash, but the numbers of a
+    run depend on it, so a sweep never changes it: it places children by `cores` instead). Doom sets 2:
+    the update runs while the env workers wait, so a second thread is free then (issue 8: 1,244 -> 1,621
+    env steps/s with GOMP_SPINCOUNT lowered in oprl_cli/__init__.py)."""
     log_interval: int = 1_000
     """Env steps between logged learner metrics (loss, epsilon, env steps per second)."""
     budget: str = "quick"
@@ -272,6 +272,12 @@ class RunConfig:
     """Testing aid: raise a RuntimeError once this many env steps are done (0 = never)."""
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     """Checkpoint schedule (operational: excluded from the config hash)."""
+
+    @property
+    def cores(self) -> int:
+        """The cores this run keeps busy, what a sweep places it by: its torch threads or its env workers,
+        whichever are more (the loop waits on the workers while it acts and updates, and they wait on it)."""
+        return max(1, self.torch_threads, self.env_workers)
 
     def validate(self) -> None:
         require(known_env(self.env), "env", f"unknown env {self.env!r}; allowed: {ENV_CHOICES}")

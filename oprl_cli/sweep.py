@@ -132,7 +132,12 @@ def run_sweep(
             )
         )
     common = {"parent_run_id": parent.run_id, "tracking_uri": tracker.uri, "command": command, "code": code}
-    payloads = [{**common, "members": pack} for pack in pack_populations(members, population, backend.workers)]
+    cores = {m["config"]: cfg.cores for cfg, m in members}
+    payloads = [
+        # what the pack keeps busy: its members train in one process, in lockstep
+        {**common, "members": pack, "cores": max(cores[m["config"]] for m in pack)}
+        for pack in pack_populations(members, population, backend.workers)
+    ]
     resumed = sum(m["resume_run_id"] is not None for _, m in members)
     parent.set_tags({"resumed_children": str(resumed), "populations": str(len(payloads))})
     try:

@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import pytest
 from conftest import EXPERIMENTS, ROOT, tiny_experiments
@@ -10,7 +11,7 @@ from mlflow.tracking import MlflowClient
 
 from oprl_cli.backends import LocalBackend
 from oprl_cli.config import ConfigError
-from oprl_cli.experiments import expand
+from oprl_cli.experiments import expand, resolve
 from oprl_cli.sweep import Child, run_sweep
 from oprl_cli.tracking import Tracker
 
@@ -233,3 +234,20 @@ def test_the_papers_doom_grid_expands_to_14_settings_and_2_of_issue_35_times_3_s
     assert {f"eq11-delta{d}" for d in (5, 8, 10, 12, 20)} <= settings
     assert {f"eq12-M{m}-delta10" for m in (1, 3, 5)} <= settings
     assert all(c.learner == "a2c" and c.env_workers == 2 for _, c in children)
+
+
+def test_children_are_placed_by_the_cores_they_keep_busy():
+    """A Doom child keeps 2 cores busy (2 env workers, 2 torch threads), a delivery child 1; a sweep starts a
+    child only while the cores left hold it, or when nothing runs (one bigger than the machine runs alone)."""
+    assert resolve("doom", "quick", {}, EXPERIMENTS).cores == 2
+    assert resolve("delivery", "quick", {}, EXPERIMENTS).cores == 1
+    backend = LocalBackend(4)
+    backend.cores = 2
+
+    def slot(cores):
+        return SimpleNamespace(payload=None if cores is None else {"cores": cores})
+
+    assert backend._fits([], {"cores": 2}) and backend._fits([], {"cores": 5})
+    assert not backend._fits([slot(2)], {"cores": 1})
+    assert backend._fits([slot(1), slot(None)], {"cores": 1})
+    assert not backend._fits([slot(1), slot(1)], {"cores": 1})

@@ -6,7 +6,6 @@ the driver planned with; a worker whose code differs runs none of it (`worker_co
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import hashlib
 import importlib
@@ -95,9 +94,8 @@ def run_child(payload: dict[str, Any], events: Any) -> list[ChildResult]:
         return [ChildResult(name, grid, "FAILED", error=error) for name, grid in payload_names(payload)]
     cfgs = []
     for member in members:
-        cfg = from_toml(member["config"])
-        # torch threads are operational (not in the config hash): never more than the CPUs this child has
-        cfgs.append(dataclasses.replace(cfg, torch_threads=min(cfg.torch_threads, max(1, int(payload.get("cpus", 1))))))
+        # its torch threads as configured: the run's numbers depend on them, not on how the sweep placed it
+        cfgs.append(from_toml(member["config"]))
     # several children share this machine: pinning their env workers would stack them on the first cores
     os.environ["OPRL_PIN_ENV_WORKERS"] = "1" if payload.get("pin", False) else "0"
     runs = []

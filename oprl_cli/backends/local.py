@@ -56,9 +56,15 @@ class _Slot:
 
 
 class LocalBackend:
-    """Children on this machine in `workers` spawned worker processes (one torch thread each), each with a
-    pipe of its own: a worker that dies (kill -9, out of memory) fails only the child it was running, a new
-    worker takes its place, and the other children go on.
+    """Children on this machine in at most `workers` spawned worker processes, each with a pipe of its
+    own: a worker that dies (kill -9, out of memory) fails only the child it was running, a new worker
+    takes its place, and the other children go on.
+
+    Placed by cost (issue 36): a child starts only while the cores the running ones keep busy (each
+    payload's `cores`: its torch threads or its env workers, whichever are more) leave room for its own,
+    or when nothing runs (a child bigger than the machine runs alone). A child keeps its configured torch
+    threads wherever it runs, so its numbers do not depend on the sweep: a Doom child (2 env workers, 2
+    threads) on 2 cores runs alone, 1-core delivery children side by side.
 
     Interrupted (Ctrl-C, or SIGTERM to the driver), it starts no more children, asks the running ones to
     stop (SIGTERM: each saves a checkpoint and ends its run KILLED), waits for them, then re-raises."""
@@ -67,7 +73,8 @@ class LocalBackend:
     """How long stopping children get to checkpoint before they are killed."""
 
     def __init__(self, workers: int | None = None):
-        self.workers = workers or usable_cores()
+        self.cores = usable_cores()
+        self.workers = workers or self.cores
         self.info = {"backend": "local"}
 
     def close(self) -> None:
@@ -76,9 +83,8 @@ class LocalBackend:
     def run(self, payloads: list[dict[str, Any]], on_event: Callable[[Event], None]) -> Iterator[ChildResult]:
         ctx = mp.get_context("spawn")
         os.environ.setdefault("OMP_NUM_THREADS", "1")
-        pin = self.workers == 1  # one child at a time owns the machine's cores
-        cpus = max(1, usable_cores() // self.workers)
-        queue = [{**p, "pin": pin, "cpus": cpus} for p in payloads]
+        # a child that owns the machine's cores pins its env workers (others would stack on the first cores)
+        queue = [{**p, "pin": self.workers == 1 or p.get("cores", 1) >= self.cores} for p in payloads]
         slots: list[_Slot] = []
         try:
             yield from self._loop(ctx, queue, slots, on_event)
@@ -91,6 +97,11 @@ class LocalBackend:
         proc.start()
         child_conn.close()
         return _Slot(proc, parent_conn)
+
+    def _fits(self, slots: list[_Slot], payload: dict[str, Any]) -> bool:
+        """Whether `payload` may start now: nothing runs, or the cores left hold its own."""
+        busy = sum(s.payload.get("cores", 1) for s in slots if s.payload is not None)
+        return busy == 0 or busy + payload.get("cores", 1) <= self.cores
 
     @staticmethod
     def _assign(slot: _Slot, queue: list[dict[str, Any]]) -> bool:
@@ -133,9 +144,10 @@ class LocalBackend:
         while (queue and not interrupted) or any(s.payload is not None for s in slots):
             try:
                 for slot in list(slots):
-                    if slot.payload is None and queue and not interrupted and not self._assign(slot, queue):
-                        slots.remove(slot)  # an idle worker that died: its payload went back to the queue
-                while queue and not interrupted and len(slots) < self.workers:
+                    if slot.payload is None and queue and not interrupted and self._fits(slots, queue[0]):
+                        if not self._assign(slot, queue):
+                            slots.remove(slot)  # an idle worker that died: its payload went back to the queue
+                while queue and not interrupted and len(slots) < self.workers and self._fits(slots, queue[0]):
                     slot = self._start(ctx)
                     slots.append(slot)
                     if not self._assign(slot, queue):  # a worker that dies at once: fail the child, not loop

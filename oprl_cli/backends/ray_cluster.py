@@ -85,12 +85,13 @@ class _RayEvents:
 
 
 def _ray_child(payload: dict[str, Any], actor: Any) -> list[ChildResult]:
-    """A Ray task: one child run, with at most as many torch threads as CPUs reserved for it."""
+    """A Ray task: one child run (its payload, with its configured torch threads)."""
     return run_child(payload, _RayEvents(actor))
 
 
 class RayBackend:
-    """Children as plain Ray tasks (one `ray.remote` call each, `cpus_per_child` CPUs reserved).
+    """Children as plain Ray tasks (one `ray.remote` call each), each reserving the cores it keeps busy
+    (`RunConfig.cores`: a Doom child 2), at least `cpus_per_child` and at most one node's CPUs.
 
     `address` (or RAY_ADDRESS) joins a running cluster (`ray start --head` ...); without one a local Ray
     runtime is started with this machine's usable cores and shut down by `close()`. Tasks are not retried
@@ -139,6 +140,8 @@ class RayBackend:
             raise ConfigError(self._local_store_message(local_store))
         cpus = ray.cluster_resources().get("CPU", 0.0)
         self.workers = max(1, int(cpus // cpus_per_child))
+        # the most a child may reserve: one node's CPUs (a task asking for more would never be scheduled)
+        self.node_cpus = max((n.get("Resources", {}).get("CPU", 0.0) for n in nodes), default=cpus) or cpus_per_child
         self.info = {
             "backend": "ray",
             "ray_address": self.address or "local runtime",
@@ -159,8 +162,14 @@ class RayBackend:
         from ray.util.queue import Queue
 
         events = Queue(actor_options={"num_cpus": 0})
-        task = ray.remote(num_cpus=self.cpus_per_child, max_retries=0)(_ray_child)
-        pending = {task.remote({**p, "cpus": self.cpus_per_child}, events.actor): p for p in payloads}
+        task = ray.remote(max_retries=0)(_ray_child)
+        # each child reserves what it keeps busy (its torch threads or env workers), at least cpus_per_child
+        pending = {
+            task.options(num_cpus=min(max(self.cpus_per_child, p.get("cores", 1)), self.node_cpus)).remote(
+                p, events.actor
+            ): p
+            for p in payloads
+        }
         try:
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.2)

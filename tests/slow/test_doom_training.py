@@ -88,3 +88,35 @@ def test_a_doom_sweep_trains_a2c_with_oprl_and_main_only_then_records_and_tabula
     row = re.search(r"\| M4-K2\s+\|\s+0 \|\s+(\d+) \|", weights)
     assert row and "corr(health, w_kills)" in weights, weights
     assert (out / "doom" / "balancer.png").exists()
+
+
+def test_a_doom_child_gives_the_same_run_alone_and_in_a_1_or_2_worker_sweep(tmp_path):
+    """Placement by cost (issue 36): a Doom child keeps its configured 2 torch threads wherever a sweep
+    places it (a sweep used to cap them at its share of the cores, 1 in a 2-worker sweep on 2 cores, and
+    the same seed gave another run), so main-only at seed 0 is the same run, bit for bit, alone, in a
+    1-worker sweep and in a 2-worker sweep."""
+    experiments = tmp_path / "experiments.toml"
+    data = tomllib.loads(EXPERIMENTS.read_text())
+    data["doom"]["budgets"]["tiny"] = dict(parse_set(item) for item in DOOM_SETS)
+    experiments.write_text(tomli_w.dumps(data))
+    stores = {name: f"sqlite:///{tmp_path / name}.db" for name in ("alone", "one", "two")}
+    common = ["--env", "doom", "--budget", "tiny", "--experiments", str(experiments)]
+    ran = [oprl("train", *common, "--scheme", "main", "--tracking-uri", stores["alone"])]
+    for name, workers, seeds in (("one", "1", "1"), ("two", "2", "2")):
+        sweep = ["compare", "baselines", *common, "--only", "main:gamma0.95", "--seeds", seeds]
+        ran.append(oprl(*sweep, "--workers", workers, "--tracking-uri", stores[name]))
+    assert all(result.returncode == 0 for result in ran), [r.output for r in ran]
+    runs = {}
+    for name, store in stores.items():
+        client = MlflowClient(store)
+        found = client.search_runs([client.get_experiment_by_name("oprl-doom").experiment_id])
+        (run,) = [r for r in found if r.data.tags.get("seed") == "0" and "config_hash" in r.data.tags]
+        histories = {
+            key: [(m.step, m.value) for m in client.get_metric_history(run.info.run_id, key)]
+            for key in ("train/policy_loss", "train/value_loss", "train/entropy")
+        }
+        runs[name] = (run.data.tags["config_hash"], run.data.params["torch_threads"], histories)
+    assert runs["alone"][0] == runs["one"][0] == runs["two"][0]  # the same config
+    assert runs["alone"][2]["train/policy_loss"]  # something was compared
+    assert runs["alone"][2] == runs["one"][2] == runs["two"][2]
+    assert runs["alone"][1] == runs["one"][1] == runs["two"][1] == "2"  # its threads, wherever it ran
