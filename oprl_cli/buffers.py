@@ -2,7 +2,7 @@
 (as morl-baselines' `common/buffer.py` does): OP-RL's weights change between iterations, so the
 scalar reward is computed at learning time with the current weights, never at storage time.
 
-The replay has a leading MEMBER axis (population training, README "Population training"): member m's transitions live
+The replay has a leading MEMBER axis (population training, docs/operations.md "Population training"): member m's transitions live
 in row m of every array, each member has its own write position, and a batch gathers each member's own
 indices. One member's state is the same dict a single run saves, so checkpoints do not depend on P."""
 

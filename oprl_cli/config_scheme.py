@@ -56,7 +56,7 @@ class OPRLConfig:
     """Adam's L2 weight decay on the weight net's parameters."""
     refit: bool = True
     """Re-initialise the weight net (and its optimiser) at every WeightUpdate instead of warm-starting:
-    chosen by measurement (README, "OP-RL's balancing"): warm-started, the logit gaps grew to 27 and the
+    chosen by measurement (docs/balancer.md, "The fixes"): warm-started, the logit gaps grew to 27 and the
     weights collapsed to main-only; refitted they stayed at 5-8 (label noise 0.1 and held-out early
     stopping did not bound them; weight decay 0.01 did, with slower learning). False: warm start."""
     logit_bound: float = 0.0

@@ -154,7 +154,7 @@ class RayBackend:
     def _local_store_message(self, uri: str) -> str:
         return (
             f"tracking store {uri} is on this machine's disk, which Ray workers on other machines cannot write; "
-            "start an MLflow server (see README, 'Running on a cluster') and pass --tracking-uri http://HOST:5000"
+            "start an MLflow server (see docs/cluster.md) and pass --tracking-uri http://HOST:5000"
         )
 
     def run(self, payloads: list[dict[str, Any]], on_event: Callable[[Event], None]) -> Iterator[ChildResult]:
