@@ -191,9 +191,17 @@ def test_every_command_and_make_target_the_readme_names_exists():
     assert not targets - makefile, f"README.md names targets the Makefile does not have: {sorted(targets - makefile)}"
 
 
-def committed_result_sets():
+def committed_results():
     names = subprocess.run(["git", "ls-files", "results"], cwd=ROOT, capture_output=True, text=True, check=True)
-    return {name.split("/")[1] for name in names.stdout.splitlines() if name.count("/") >= 2}
+    return names.stdout.splitlines()
+
+
+def committed_result_sets():
+    return {name.split("/")[1] for name in committed_results() if name.count("/") >= 2}
+
+
+def committed_readmes():
+    return [ROOT / name for name in sorted(committed_results()) if name.endswith("/README.md")]
 
 
 def test_the_results_index_names_every_result_set_and_quotes_its_command():
@@ -206,7 +214,7 @@ def test_the_results_index_names_every_result_set_and_quotes_its_command():
     regenerate = re.compile(r"^Regenerate: `([^`]+)`", re.M)
     unquoted = [
         f"{readme.relative_to(ROOT)}: {command}"
-        for readme in sorted((ROOT / "results").glob("**/README.md"))
+        for readme in committed_readmes()  # not results/first-look/, which `make run` writes and git ignores
         for command in regenerate.findall(readme.read_text())
         if f"`{command}`" not in index
     ]
