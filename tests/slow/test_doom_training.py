@@ -1,8 +1,10 @@
 """Doom training end to end (the slow tier): the modified "defend the line" on real ViZDoom, A2C with
-OP-RL and main-only through the one trainer loop, as a sweep of two children in two worker processes that
-each start their own env workers, then `oprl eval --record` and `oprl table --env doom` on those runs.
-A Doom run resumed after SIGINT is in test_faults.py; the scenario's rules are in tests/test_doom.py."""
+OP-RL and main-only through the one trainer loop, as a sweep of two children in sweep worker processes that
+each start their own env workers, then `oprl eval --record` and `oprl table --env doom` on those runs; and
+one child's run the same, bit for bit, wherever the sweep places it. A Doom run resumed after SIGINT is in
+test_faults.py, its env workers killed in test_env_workers.py; the scenario's rules are in tests/test_doom.py."""
 
+import os
 import re
 import tomllib
 
@@ -13,6 +15,7 @@ import tomli_w
 from conftest import EXPERIMENTS, flat, oprl
 from mlflow.tracking import MlflowClient
 
+from oprl_cli.backends.child import usable_cores
 from oprl_cli.config import parse_set
 
 DOOM_SETS = [
@@ -46,9 +49,12 @@ def test_a_doom_sweep_trains_a2c_with_oprl_and_main_only_then_records_and_tabula
     exp = client.get_experiment_by_name("oprl-doom")
     runs = {r.info.run_name: r for r in client.search_runs([exp.experiment_id]) if "config_hash" in r.data.tags}
     assert sorted(runs) == ["doom__main__gamma0.95__s0", "doom__oprl__M4-K2__s0"]
-    # two sweep worker processes, not this one; each child's own env worker processes (unpinned: two
-    # children share the machine) were alive at every log of its loop
-    assert len({r.data.tags["pid"] for r in runs.values()}) == 2
+    # sweep worker processes, not this one: placed by the cores they keep busy (2 each), the two children
+    # ran side by side where the machine holds both, else one after the other in one worker; each child's
+    # own env worker processes were alive at every log of its loop
+    pids = {r.data.tags["pid"] for r in runs.values()}
+    assert str(os.getpid()) not in pids
+    assert len(pids) == (2 if usable_cores() >= 4 else 1), pids
     for run in runs.values():
         assert run.info.status == "FINISHED" and run.data.params["learner"] == "a2c"
         assert run.data.params["env_workers"] == "2" and run.data.params["n_envs"] == "4"
