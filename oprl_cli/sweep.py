@@ -128,14 +128,14 @@ def run_sweep(
                     "config": child.cfg.to_toml(),
                     "grid": child.grid,
                     "resume_run_id": run_id if what == "resume" else None,
+                    "cores": child.cfg.cores,  # what the backend places it by (RunConfig.cores)
                 },
             )
         )
     common = {"parent_run_id": parent.run_id, "tracking_uri": tracker.uri, "command": command, "code": code}
-    cores = {m["config"]: cfg.cores for cfg, m in members}
     payloads = [
         # what the pack keeps busy: its members train in one process, in lockstep
-        {**common, "members": pack, "cores": max(cores[m["config"]] for m in pack)}
+        {**common, "members": pack, "cores": max(m["cores"] for m in pack)}
         for pack in pack_populations(members, population, backend.workers)
     ]
     resumed = sum(m["resume_run_id"] is not None for _, m in members)
