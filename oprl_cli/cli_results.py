@@ -1,4 +1,5 @@
-"""`oprl runs`, `oprl table`, `oprl export`: what the store (or an exported archive) holds, read only."""
+"""`oprl runs`, `oprl table`, `oprl export`: what the store (or an exported archive) holds, read only; `oprl clauses`
+and `oprl solve`: saved buffers refitted, rewards solved exactly."""
 
 from __future__ import annotations
 
@@ -240,4 +241,65 @@ def clauses(
         flags = " ".join([f"--env {env}", f"--seeds {seeds}", *(f"--set {s}" for s in set_ or [])])
         flags += "".join(f" --only {c}" for c in only or [])
         out.write_text(f"# {title}\n\n`oprl clauses {buffer} {flags}`\n\n{frame.to_markdown(index=False)}\n")
+        console.print(f"wrote {out}", markup=False)
+
+
+@app.command()
+def solve(
+    archive: Annotated[
+        list[Path] | None,
+        typer.Option(help="Put the DQN results of this `oprl export` file beside each reward (repeatable)."),
+    ] = None,
+    buffer: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Also solve OP-RL's rewards on this saved buffer (.npz, repeatable): eq. (9)'s optimum, refits."
+        ),
+    ] = None,
+    budget: Annotated[
+        str | None, typer.Option(help="Budget of the grids \\[default: the archive's, or paper].")
+    ] = None,
+    seeds: Annotated[int | None, typer.Option(min=1, help="Expect the archive's seeds 0..N-1.")] = None,
+    refit_seeds: Annotated[int, typer.Option(min=1, help="Fresh weight nets per fit and buffer.")] = 3,
+    out: Annotated[Path | None, typer.Option(help="Also write the tables as markdown.")] = None,
+) -> None:
+    """Solve charging & delivery exactly for each reward (dynamic programming): what the policy that
+    maximises each baseline's reward, eq. (9)'s optimum or a refitted weight net does, beside what DQN
+    learned (oprl_cli/solved.py). Delivery only: the one env here with an exact solution.
+
+    Example: oprl solve --archive results/paper150/delivery/runs-paper.json.gz --seeds 10
+    --buffer results/delivery/buffers/all-fixes-s0.npz --out results/delivery/solved.md
+    """
+    from oprl_cli.archive import Archive
+    from oprl_cli.collect import collect
+    from oprl_cli.experiments import expand
+    from oprl_cli.solved import fit_configs, solved_frames
+
+    try:
+        source = Archive(archive) if archive else None
+        if source is not None and source.env != "delivery":
+            raise ConfigError(f"--archive {source.path}: holds runs of {source.env!r}; oprl solve solves delivery only")
+        if source is not None and budget not in (None, source.budget):
+            raise ConfigError(f"--budget {budget!r}: the archive {source.path} holds runs of budget {source.budget!r}")
+        budget = source.budget if source is not None else budget or "paper"
+        configs = expand("delivery", budget, seeds=1)
+        fits = fit_configs([*configs, *expand("delivery", budget, seeds=1, comparison="ablation")])
+        col = collect(source, "delivery", budget, seeds=seeds) if source is not None else None
+        frame, weights = solved_frames(configs, fits, buffer or [], col, refit_seeds)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    title = "each reward's exact optimal policy on charging & delivery, beside what DQN learned from it"
+    console.print(rich_table(title, frame))
+    if len(weights):
+        console.print(rich_table("eq. (9)'s optimal weights by battery bin", weights))
+    if out is not None:
+        flags = [*(f"--archive {a}" for a in archive or []), *(f"--buffer {b}" for b in buffer or [])]
+        flags += [f"--budget {budget}"] + ([f"--seeds {seeds}"] if seeds else []) + [f"--refit-seeds {refit_seeds}"]
+        body = (
+            f"# {title}\n\nRegenerate: `oprl solve {' '.join(flags)} --out {out}`\n\n{frame.to_markdown(index=False)}\n"
+        )
+        if len(weights):
+            body += f"\n## eq. (9)'s optimal weights by battery bin\n\n{weights.to_markdown(index=False)}\n"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(body)
         console.print(f"wrote {out}", markup=False)

@@ -38,6 +38,15 @@ class OPRLConfig:
     1/d), 40 iterations, ends 1.5% below / 0.1% above it (Doom's `oprl-lbfgs` grid), from a random start
     3% below for one seed, 3% above for the other. Not in the paper, which fixes eq. (9) but not its
     optimiser."""
+    fit_evaluations: int = 0
+    """L-BFGS only: the most loss evaluations of one step() (its line searches included); 0: torch's
+    default, 1.25 x `weight_updates` (50 at 40 iterations). In the loop on charging & delivery most of
+    the `lbfgs` grid's fits that ended above eq. (9)'s reference had used all 50 (results/fit-medium/)."""
+    fit_restarts: int = 0
+    """L-BFGS only: after the fit stops (its iterations, evaluations or tolerances spent), start it again
+    from where it stopped with an empty curvature memory, this many times at most, while a restart still
+    lowers the loss. The rest of the `lbfgs` grid's misses had stopped early (17-43 evaluations): a line
+    search that found no step along a stale quasi-Newton direction."""
     hidden: tuple[int, ...] = (100, 50)
     """Hidden sizes: shaped like the policy net, with the action appended to the input (Appendix C)."""
     initial_main_weight: float = 0.0
@@ -82,6 +91,13 @@ class OPRLConfig:
             f"{path}.optimizer",
             f"unknown optimizer {self.optimizer!r}; allowed: {', '.join(OPTIMIZERS)}",
         )
+        require(self.fit_evaluations >= 0, f"{path}.fit_evaluations", f"must be >= 0, got {self.fit_evaluations}")
+        require(self.fit_restarts >= 0, f"{path}.fit_restarts", f"must be >= 0, got {self.fit_restarts}")
+        if self.optimizer != "lbfgs":
+            for name in ("fit_evaluations", "fit_restarts"):
+                require(
+                    getattr(self, name) == 0, f"{path}.{name}", f"an lbfgs setting: must be 0 with {self.optimizer!r}"
+                )
         if self.optimizer == "lbfgs":
             require(self.holdout == 0, f"{path}.holdout", "lbfgs fits every pair: holdout must be 0")
             require(self.weight_decay == 0, f"{path}.weight_decay", "lbfgs has no weight decay: must be 0")

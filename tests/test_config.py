@@ -74,6 +74,11 @@ def test_parse_set(item, expected):
             {"scheme.oprl.optimizer": "lbfgs", "scheme.oprl.holdout": 0.2},
             "scheme.oprl.holdout: lbfgs fits every pair: holdout must be 0",
         ),
+        (
+            {"scheme.oprl.fit_restarts": 2},
+            "scheme.oprl.fit_restarts: an lbfgs setting: must be 0 with 'adam'",
+        ),
+        ({"scheme.oprl.fit_evaluations": -1}, "scheme.oprl.fit_evaluations: must be >= 0, got -1"),
     ],
 )
 def test_bad_values_are_named(overrides, message):

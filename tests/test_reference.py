@@ -1,6 +1,7 @@
 """The convex reference of eq. (9) (oprl_cli/balance/reference.py) on planted buffers whose optimum is
 known by hand, and the WeightUpdate metrics that set the weight net's loss beside it."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -129,3 +130,27 @@ def test_full_batch_lbfgs_reaches_the_reference_or_the_gap_says_it_stalled():
     again.load_state_dict(scheme.state_dict())
     assert isinstance(again.optimizer, torch.optim.LBFGS)
     assert again.optimizer.state_dict()["state"].keys() == scheme.optimizer.state_dict()["state"].keys()
+
+
+def _planted_two_state_fit(cfg: OPRLConfig, seed: int) -> dict[str, float]:
+    """One WeightUpdate from torch seed `seed` on the buffer of the test above (the net can meet the reference)."""
+    info = EnvInfo(spaces.Box(0.0, 1.0, (2,), np.float32), spaces.Discrete(2), 2, ("main", "aux"), ())
+    torch.manual_seed(seed)
+    scheme = OPRL(cfg, info, np.random.default_rng(0))
+    for name in "ABC":
+        rewards = np.array(ROWS[name], np.float32)
+        obs = np.where(rewards[:, :1] > 0, 0.2, 0.8).repeat(2, axis=1).astype(np.float32)
+        scheme.observe_episode(Trajectory(obs, np.zeros(len(rewards), np.int64), rewards))
+    return scheme.update()
+
+
+def test_lbfgs_evaluations_cap_the_fit_and_restarts_finish_a_fit_its_iterations_cut_short():
+    """`fit_evaluations` caps the loss evaluations of the step; `fit_restarts` starts L-BFGS again from where
+    it stopped: from torch seed 1, 10 iterations leave the fit 1% above the reference, and restarts reach it."""
+    base = OPRLConfig(capacity=3, retain=1, weight_updates=10, optimizer="lbfgs", logit_bound=4.0)
+    capped = _planted_two_state_fit(dataclasses.replace(base, weight_updates=100, fit_evaluations=3), 1)
+    assert capped["balancer/fit_evaluations"] == 3
+    short = _planted_two_state_fit(base, 1)
+    restarted = _planted_two_state_fit(dataclasses.replace(base, fit_restarts=5), 1)
+    assert short["balancer/reference_gap"] > 0.01 > 1e-3 > restarted["balancer/reference_gap"], (short, restarted)
+    assert short["balancer/fit_restarts"] == 0 < restarted["balancer/fit_restarts"] <= 5

@@ -151,10 +151,12 @@ def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure
         "absolute-clause",
         "pareto-only-clause",
         "lbfgs",
+        "lbfgs-evals",
+        "lbfgs-restarts",
         "the paper (Table II)",
     ]
     # all-fixes is the baselines' OP-RL grid: its run is the one the baseline sweep made
-    assert table["seeds"].tolist() == [1, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, MISSING]
+    assert table["seeds"].tolist() == [1, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0, MISSING]
     # each WeightUpdate logged its fit's gap to eq. (9)'s convex reference: a share of them in [0, 1]
     share = table.loc["all-fixes", "fits within 2% of eq. (9)'s optimum"]
     assert (

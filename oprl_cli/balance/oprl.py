@@ -29,7 +29,7 @@ from oprl_cli.balance.buffer import Packed, TrajectoryBuffer
 from oprl_cli.balance.diagnostics import BINS
 from oprl_cli.balance.op_pareto import by_absolute_clause
 from oprl_cli.balance.preference import fit, preference_loss
-from oprl_cli.balance.reference import reference_optimum
+from oprl_cli.balance.reference import Reference, reference_optimum
 from oprl_cli.balance.weight_net import WeightNet
 from oprl_cli.config import OPRLConfig
 from oprl_cli.env_info import EnvInfo
@@ -67,6 +67,7 @@ class OPRL(RewardScheme):
                 self.net.parameters(),
                 lr=1.0,
                 max_iter=self.cfg.weight_updates,
+                max_eval=self.cfg.fit_evaluations or None,  # None: torch's 1.25 x max_iter
                 history_size=20,
                 tolerance_grad=1e-9,
                 tolerance_change=1e-12,
@@ -145,15 +146,19 @@ class OPRL(RewardScheme):
 
     def _reference(self, packed: Packed, fitted: np.ndarray, net_loss: float) -> dict[str, float]:
         """The convex reference of eq. (9) on the fitted pairs (`reference.py`), beside the net's loss."""
+        ref = self.reference(packed, fitted)
+        if ref is None:  # no ordered pair: no reference
+            return {}
+        return diagnostics.reference_metrics(ref, net_loss, self.feature, self.info.objective_names)
+
+    def reference(self, packed: Packed, fitted: np.ndarray) -> Reference | None:
+        """eq. (9)'s minimum over weights constant per (objective, bin of the state feature) on `fitted`."""
         rewards = packed.rewards.numpy()
         if self.feature is None:
             bins, n_bins = np.zeros(len(rewards), np.int64), 1
         else:
             bins, n_bins = diagnostics.state_bins(diagnostics.feature_values(packed, self.feature), self.feature), BINS
-        ref = reference_optimum(rewards, packed.offsets, bins, n_bins, fitted, self.cfg.label_noise)
-        if ref is None:  # no ordered pair: no reference
-            return {}
-        return diagnostics.reference_metrics(ref, net_loss, self.feature, self.info.objective_names)
+        return reference_optimum(rewards, packed.offsets, bins, n_bins, fitted, self.cfg.label_noise)
 
     def _fitted_pairs(self, returns: np.ndarray, pairs: np.ndarray) -> np.ndarray:
         """The ordered pairs WeightUpdate fits: all of them, or one clause's (`clauses`). The diagnostics

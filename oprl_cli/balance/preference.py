@@ -84,7 +84,9 @@ def _fit_full_batch(
     returns_of: Callable[[np.ndarray], torch.Tensor], optimizer: torch.optim.LBFGS, pairs: np.ndarray, cfg: OPRLConfig
 ) -> dict[str, float]:
     """`scheme.oprl.optimizer = "lbfgs"`: eq. (9) on every pair at each evaluation, one L-BFGS step() of at
-    most `weight_updates` iterations (the optimiser's max_iter). No pair is sampled: no RNG is drawn."""
+    most `weight_updates` iterations and `fit_evaluations` evaluations, then up to `fit_restarts` more from
+    where it stopped with an empty curvature memory while they lower the loss. No pair is sampled: no RNG
+    is drawn."""
     losses: list[float] = []
 
     def closure() -> torch.Tensor:
@@ -94,12 +96,24 @@ def _fit_full_batch(
         losses.append(loss.item())
         return loss
 
-    optimizer.step(closure)  # type: ignore[no-untyped-call]  # (torch leaves LBFGS.step unannotated)
-    iterations = optimizer.state[optimizer.param_groups[0]["params"][0]].get("n_iter", 0)
+    iterations, restarts, best = 0, 0, float("inf")
+    for attempt in range(1 + cfg.fit_restarts):
+        if attempt:  # a restart keeps the parameters, not the curvature memory of where the last one stalled
+            optimizer.state.clear()
+        optimizer.step(closure)  # type: ignore[no-untyped-call]  # (torch leaves LBFGS.step unannotated)
+        iterations += optimizer.state[optimizer.param_groups[0]["params"][0]].get("n_iter", 0)
+        if not cfg.fit_restarts:
+            break
+        with torch.no_grad():  # the loss where step() left the parameters (its last evaluation may be a trial)
+            end = _loss(returns_of, pairs, cfg.label_noise).item()
+        if end >= best - 1e-9:  # this restart found nothing lower: the fit has converged
+            break
+        best, restarts = end, attempt
     return {
         "balancer/loss": float(np.mean(losses)),
         "balancer/fit_steps": float(iterations),
         "balancer/fit_evaluations": float(len(losses)),
+        "balancer/fit_restarts": float(restarts),
     }
 
 
