@@ -104,36 +104,9 @@ def test_a_weight_update_logs_the_nets_end_loss_beside_the_reference_it_cannot_b
     assert 0.0 < metrics["balancer/min_rewarded_w"] < 1.0
 
 
-def test_full_batch_lbfgs_reaches_the_reference_or_the_gap_says_it_stalled():
-    """`scheme.oprl.optimizer = "lbfgs"` on the planted buffer with main and aux rewarded in two states (the
-    softmax no longer ties them, so the net can meet the one-bin reference: w_m -> 1 in the first state,
-    w_a = 1/2 in the second, the logit bound 4 capping w_m at 0.9997). From torch seed 1's init it does;
-    from seed 0's the first line search saturates the softmax and the fit stalls in its corner (w_a -> 0),
-    which the reference gap reports. The fit draws nothing from the scheme's RNG, and the optimiser's state
-    survives a checkpoint's state_dict round trip."""
-    info = EnvInfo(spaces.Box(0.0, 1.0, (2,), np.float32), spaces.Discrete(2), 2, ("main", "aux"), ())
-    cfg = OPRLConfig(capacity=3, retain=1, weight_updates=100, optimizer="lbfgs", logit_bound=4.0)
-    gaps = {}
-    for seed in (0, 1):
-        torch.manual_seed(seed)
-        scheme = OPRL(cfg, info, np.random.default_rng(0))
-        for name in "ABC":
-            rewards = np.array(ROWS[name], np.float32)
-            obs = np.where(rewards[:, :1] > 0, 0.2, 0.8).repeat(2, axis=1).astype(np.float32)
-            scheme.observe_episode(Trajectory(obs, np.zeros(len(rewards), np.int64), rewards))
-        metrics = scheme.update()
-        assert scheme.rng.bit_generator.state == np.random.default_rng(0).bit_generator.state
-        assert 1 <= metrics["balancer/fit_steps"] <= 100
-        gaps[seed] = metrics["balancer/reference_gap"]
-    assert gaps[1] == pytest.approx(0.0, abs=1e-3) and gaps[0] > 0.01, gaps
-    again = OPRL(cfg, info, np.random.default_rng(1))
-    again.load_state_dict(scheme.state_dict())
-    assert isinstance(again.optimizer, torch.optim.LBFGS)
-    assert again.optimizer.state_dict()["state"].keys() == scheme.optimizer.state_dict()["state"].keys()
-
-
-def _planted_two_state_fit(cfg: OPRLConfig, seed: int) -> dict[str, float]:
-    """One WeightUpdate from torch seed `seed` on the buffer of the test above (the net can meet the reference)."""
+def _planted_two_state_fit(cfg: OPRLConfig, seed: int) -> tuple[OPRL, dict[str, float]]:
+    """One WeightUpdate from torch seed `seed` on a planted buffer where main and aux are rewarded in two
+    different states (obs 0.2 and 0.8), so the net can meet the one-bin reference."""
     info = EnvInfo(spaces.Box(0.0, 1.0, (2,), np.float32), spaces.Discrete(2), 2, ("main", "aux"), ())
     torch.manual_seed(seed)
     scheme = OPRL(cfg, info, np.random.default_rng(0))
@@ -141,16 +114,37 @@ def _planted_two_state_fit(cfg: OPRLConfig, seed: int) -> dict[str, float]:
         rewards = np.array(ROWS[name], np.float32)
         obs = np.where(rewards[:, :1] > 0, 0.2, 0.8).repeat(2, axis=1).astype(np.float32)
         scheme.observe_episode(Trajectory(obs, np.zeros(len(rewards), np.int64), rewards))
-    return scheme.update()
+    return scheme, scheme.update()
+
+
+def test_full_batch_lbfgs_reaches_the_reference_or_the_gap_says_it_stalled():
+    """`scheme.oprl.optimizer = "lbfgs"` on the planted buffer with main and aux rewarded in two states (the
+    softmax no longer ties them, so the net can meet the one-bin reference: w_m -> 1 in the first state,
+    w_a = 1/2 in the second, the logit bound 4 capping w_m at 0.9997). From torch seed 1's init it does;
+    from seed 0's the first line search saturates the softmax and the fit stalls in its corner (w_a -> 0),
+    which the reference gap reports. The fit draws nothing from the scheme's RNG, and the optimiser's state
+    survives a checkpoint's state_dict round trip."""
+    cfg = OPRLConfig(capacity=3, retain=1, weight_updates=100, optimizer="lbfgs", logit_bound=4.0)
+    gaps = {}
+    for seed in (0, 1):
+        scheme, metrics = _planted_two_state_fit(cfg, seed)
+        assert scheme.rng.bit_generator.state == np.random.default_rng(0).bit_generator.state
+        assert 1 <= metrics["balancer/fit_steps"] <= 100
+        gaps[seed] = metrics["balancer/reference_gap"]
+    assert gaps[1] == pytest.approx(0.0, abs=1e-3) and gaps[0] > 0.01, gaps
+    again = OPRL(cfg, scheme.info, np.random.default_rng(1))
+    again.load_state_dict(scheme.state_dict())
+    assert isinstance(again.optimizer, torch.optim.LBFGS)
+    assert again.optimizer.state_dict()["state"].keys() == scheme.optimizer.state_dict()["state"].keys()
 
 
 def test_lbfgs_evaluations_cap_the_fit_and_restarts_finish_a_fit_its_iterations_cut_short():
     """`fit_evaluations` caps the loss evaluations of the step; `fit_restarts` starts L-BFGS again from where
     it stopped: from torch seed 1, 10 iterations leave the fit 1% above the reference, and restarts reach it."""
     base = OPRLConfig(capacity=3, retain=1, weight_updates=10, optimizer="lbfgs", logit_bound=4.0)
-    capped = _planted_two_state_fit(dataclasses.replace(base, weight_updates=100, fit_evaluations=3), 1)
+    _, capped = _planted_two_state_fit(dataclasses.replace(base, weight_updates=100, fit_evaluations=3), 1)
     assert capped["balancer/fit_evaluations"] == 3
-    short = _planted_two_state_fit(base, 1)
-    restarted = _planted_two_state_fit(dataclasses.replace(base, fit_restarts=5), 1)
+    _, short = _planted_two_state_fit(base, 1)
+    _, restarted = _planted_two_state_fit(dataclasses.replace(base, fit_restarts=5), 1)
     assert short["balancer/reference_gap"] > 0.01 > 1e-3 > restarted["balancer/reference_gap"], (short, restarted)
     assert short["balancer/fit_restarts"] == 0 < restarted["balancer/fit_restarts"] <= 5
