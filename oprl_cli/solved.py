@@ -7,7 +7,7 @@ paper's baselines (each grid setting's own scheme, at its gamma), and OP-RL's re
 - eq. (9)'s convex optimum over weights constant per (objective, battery bin) (`reference.py`): the reward
   a perfect WeightUpdate with that state feature would hand the policy;
 - the weight net refitted on the buffer from fresh nets with a grid's fit (the `oprl` grid's Adam, the
-  `lbfgs` grid's L-BFGS): the reward the loop's WeightUpdate does hand it.
+  `lbfgs` and `lbfgs-evals` grids' L-BFGS): the reward the loop's WeightUpdate does hand it.
 Beside each, the DQN's greedy deliveries of the runs in an archive: where the exact policy of a reward
 and the learner's result agree, the learner did its job and the reward decides the outcome.
 """
@@ -35,8 +35,8 @@ from oprl_cli.registry import built_info, make_env
 from oprl_cli.stats import fmt_interval
 
 MISSING = "—"
-OPRL_FITS = ("oprl", "lbfgs")
-"""The grids whose WeightUpdate settings refit the buffers: the paper's Adam fit and the L-BFGS one."""
+OPRL_FITS = ("oprl", "lbfgs", "lbfgs-evals")
+"""The grids whose WeightUpdate settings refit the buffers: the paper's Adam fit and the L-BFGS ones."""
 
 
 def scheme_weights(scheme: RewardScheme) -> Weights:
@@ -110,7 +110,7 @@ def buffer_rows(
     scheme = OPRL(base.scheme.oprl, info, np.random.default_rng(0))
     scheme.buffer = load_buffer(buffer)
     buf = scheme.buffer
-    ref = scheme.reference(buf.pack(), scheme._fitted_pairs(buf.return_matrix(), buf.ordered_pairs()))
+    ref = scheme.reference(buf.pack(), scheme.fitted_pairs(buf.return_matrix(), buf.ordered_pairs()))
     if ref is None or scheme.feature is None:
         raise ConfigError(f"{buffer}: no strictly ordered pair, so eq. (9) has no optimum to solve for")
     rows = [

@@ -114,7 +114,7 @@ class OPRL(RewardScheme):
             self.net.load_state_dict(self._new_net().state_dict())
             self.optimizer = self._new_optimizer()
         metrics: dict[str, float] = {}
-        fitted = self._fitted_pairs(returns, pairs)
+        fitted = self.fitted_pairs(returns, pairs)
         if len(fitted):  # no strictly ordered pair, no loss (rather than a NaN that would read as divergence)
             metrics.update(
                 fit(lambda ids: self.learned_returns(packed, ids), self.optimizer, fitted, self.cfg, self.rng)
@@ -160,7 +160,7 @@ class OPRL(RewardScheme):
             bins, n_bins = diagnostics.state_bins(diagnostics.feature_values(packed, self.feature), self.feature), BINS
         return reference_optimum(rewards, packed.offsets, bins, n_bins, fitted, self.cfg.label_noise)
 
-    def _fitted_pairs(self, returns: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    def fitted_pairs(self, returns: np.ndarray, pairs: np.ndarray) -> np.ndarray:
         """The ordered pairs WeightUpdate fits: all of them, or one clause's (`clauses`). The diagnostics
         and `pair_accuracy` always read all of them."""
         if self.cfg.clauses == "op-pareto":
