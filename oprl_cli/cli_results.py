@@ -95,6 +95,14 @@ def table(
             min=1, help="Expect seeds 0..N-1, as `oprl compare --seeds N` ran them \\[default: the env's seeds]."
         ),
     ] = None,
+    oprl: Annotated[
+        str | None,
+        typer.Option(
+            "--oprl",
+            help="delivery: the grid whose runs stand for OP-RL in Tables I-II, the baselines and Figs. 6, e.g. "
+            "the ablation grid of a chosen fit \\[default: oprl, the paper's configuration].",
+        ),
+    ] = None,
 ) -> None:
     """Regenerate the paper's tables and figures from tracked runs or an exported archive (never trains).
 
@@ -120,6 +128,8 @@ def table(
         env, budget = source.env, source.budget
     env = env or "delivery"
     envs = list(BUILDERS) if env == "all" else [env]
+    if oprl not in (None, "oprl") and envs != ["delivery"]:
+        raise fail(f"--oprl {oprl!r}: for --env delivery only (the other envs' tables show every OP-RL grid)")
     try:
         overrides = main_override(env, main)
     except ConfigError as exc:
@@ -137,9 +147,12 @@ def table(
             newest = latest_sweep(tracker, name)
             chosen = budget or (newest.data.tags.get("budget", "quick") if newest else "quick")
             target = out / folder(name, overrides)
-            ts = builder(name, overrides)(tracker, chosen, target, experiments, seeds=seeds)
+            chosen_oprl = {"oprl": oprl} if oprl not in (None, "oprl") else {}
+            ts = builder(name, overrides)(tracker, chosen, target, experiments, seeds=seeds, **chosen_oprl)
             if seeds is not None:  # the README's Regenerate line repeats it
                 ts = dataclasses.replace(ts, flags=f"{ts.flags} --seeds {seeds}")
+            if chosen_oprl:
+                ts = dataclasses.replace(ts, flags=f"{ts.flags} --oprl {oprl}")
             hidden = 0
             for title, frame in ts.tables.values():
                 shown = without_missing(frame)

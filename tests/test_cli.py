@@ -169,6 +169,7 @@ def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, fresh_stor
         (["compare", "baselines", "--seeds", "0"], "--seeds 0: must be >= 1"),
         (["table", "--env", "mars"], "unknown env 'mars' for tables"),
         (["table", "--format", "docx"], "'docx' is not one of 'markdown', 'csv', 'latex'"),
+        (["table", "--env", "doom", "--oprl", "oprl-lbfgs"], "--oprl 'oprl-lbfgs': for --env delivery only"),
     ],
 )
 def test_sweep_and_table_bad_input_is_one_line(tmp_path, fresh_store, args, needle):

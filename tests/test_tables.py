@@ -1,11 +1,14 @@
 """Tables and figures from a real store filled by a tiny real sweep; the statistics are in test_stats.py."""
 
+import re
+
 import pandas as pd
 import pytest
 from conftest import flat, one_line_error, oprl, store_uri, tiny_experiments
 
 from oprl_cli import paper
 from oprl_cli.collect import MISSING, Cell
+from oprl_cli.config import ConfigError
 from oprl_cli.tables import delivery_tables, write
 from oprl_cli.tracking import Tracker
 
@@ -180,6 +183,18 @@ def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure
     assert (
         "(seed 0 of oprl, before-fixes)" in ts.figures["clauses.png"] and "all-fixes" not in ts.figures["clauses.png"]
     )
+    # --oprl: an ablation grid's runs stand for OP-RL in Tables I-II and the baselines (a chosen fit's)
+    chosen = delivery_tables(Tracker(store), "tiny", tmp_path / "chosen", path, oprl="before-fixes")
+    assert name in chosen.tables["table2"][0]
+    assert chosen.tables["baselines"][1].query("scheme == 'oprl'")["seeds"].tolist() == ["1/1"]
+    assert ts.tables["table2"][0] != chosen.tables["table2"][0]
+    for grid, needle in (
+        ("magic", "--oprl 'magic': no such ablation grid; allowed: oprl, absolute-clause, all-but-refit,"),
+        ("policy-waits", "--oprl 'policy-waits': the grid has no finished run at this budget and these seeds"),
+    ):
+        with pytest.raises(ConfigError, match=re.escape(needle)):
+            delivery_tables(Tracker(store), "tiny", tmp_path / "bad", path, oprl=grid)
+    assert not (tmp_path / "bad").exists()
 
 
 def test_an_archive_of_the_store_gives_the_same_tables_and_answers_its_reads(swept, tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 from collections.abc import Sequence
 from pathlib import Path
@@ -218,9 +219,20 @@ def plot_policy_maps(
 
 
 def delivery_tables(
-    tracker: RunSource, budget: str, out: Path, experiments: Path | None = None, seeds: int | None = None
+    tracker: RunSource,
+    budget: str,
+    out: Path,
+    experiments: Path | None = None,
+    seeds: int | None = None,
+    oprl: str = "oprl",
 ) -> TableSet:
+    """`oprl` names the grid whose runs stand for OP-RL in Tables I-II, the baselines (their P column) and
+    Figs. 6: the paper's configuration (`oprl`, the default) or an ablation grid, e.g. a fit chosen by its
+    gap to eq. (9)'s optimum (issue 35: the Table II trace of the chosen fit's median seed)."""
     col = collect(tracker, "delivery", budget, experiments, seeds=seeds)
+    ablation = _ablation(tracker, col, experiments, seeds, keep=oprl != "oprl")
+    if oprl != "oprl":
+        col = _standing_for_oprl(col, ablation, oprl)
     t2, t2_run = delivery_table2(tracker, col)
     tables = {
         "table1": (
@@ -254,7 +266,6 @@ def delivery_tables(
     )
     maps = plot_policy_maps(tracker, col, out / "fig7.png")
     notes = list(col.notes)
-    ablation = _ablation(tracker, col, experiments, seeds)
     if ablation is not None:
         tables["ablation"] = (
             "Ablation of OP-RL's fixes (issue 16): greedy evaluation and the learned weights, mean [95% bootstrap CI] over seeds",
@@ -297,17 +308,34 @@ def delivery_tables(
 
 
 def _ablation(
-    tracker: RunSource, baselines: Collected, experiments: Path | None, seeds: int | None = None
+    tracker: RunSource, baselines: Collected, experiments: Path | None, seeds: int | None = None, keep: bool = False
 ) -> Collected | None:
     """The ablation grids' runs, when the experiments file has such grids and one that is not also a
-    baseline (the ablation's all-fixes grid is the `oprl` grid) has runs."""
+    baseline (the ablation's all-fixes grid is the `oprl` grid) has runs (with `keep`, whenever the file
+    has ablation grids)."""
     try:
         found = collect(tracker, baselines.env, baselines.budget, experiments, comparison="ablation", seeds=seeds)
     except ConfigError:  # no ablation grids in this experiments file
         return None
     shared = {c.config_hash for cell in baselines.cells.values() for c in cell.configs}
     ran = {h for cell in found.cells.values() if len(cell.runs) for h in cell.runs["config_hash"]}
-    return found if ran - shared else None
+    return found if keep or ran - shared else None
+
+
+def _standing_for_oprl(baselines: Collected, ablation: Collected | None, grid: str) -> Collected:
+    """`baselines` with the ablation grid `grid`'s cells in place of the `oprl` grid's (`--oprl`); a
+    ConfigError naming the allowed grids when the experiments file has no such ablation grid, or when it
+    has no finished run (a table of OP-RL rows all "—" would read as a result)."""
+    grids = sorted({c.grid for c in ablation.cells.values()}) if ablation else []
+    chosen = [c for c in ablation.cells.values() if c.grid == grid] if ablation else []
+    if not chosen:
+        raise ConfigError(f"--oprl {grid!r}: no such ablation grid; allowed: oprl, {', '.join(grids) or '(none)'}")
+    if not any(len(c.runs) for c in chosen):
+        raise ConfigError(f"--oprl {grid!r}: the grid has no finished run at this budget and these seeds")
+    cells = {key: cell for key, cell in baselines.cells.items() if key[0] != "oprl"}
+    cells.update({("oprl", c.setting): dataclasses.replace(c, grid="oprl") for c in chosen})
+    notes = [n for n in baselines.notes if not n.startswith("missing run: delivery__oprl__")]
+    return dataclasses.replace(baselines, cells=cells, notes=notes)
 
 
 # --- Doom: Table III, the baselines, Figs. 8 and 10 -------------------------------------------------
