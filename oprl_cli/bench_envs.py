@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from oprl_cli.bench_base import Figure, Sizes, delivery_cfg
+from oprl_cli.bench_doom_fit import bench_doom_fit
 
 
 # -- charging & delivery -------------------------------------------------------------------------------------
@@ -221,7 +222,7 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
                 notes="medians of the interleaved runs above",
             )
         )
-    return figures
+    return figures + bench_doom_fit(sizes)
 
 
 def _doom_main(sizes: Sizes) -> dict[str, Any]:
