@@ -31,41 +31,15 @@ class BoxScaler(nn.Module):
 CNNS = ("small", "nature")
 
 
-class ConvStack(nn.Sequential):
-    """Convolutions run in channels-last memory order, filters and input: the same function as the
-    default order (outputs agree to float rounding, `Flatten` still reads them channel-first, so state
-    dicts are unchanged), but CPU oneDNN's backward pass of these strided convolutions is 2-3x faster
-    in it (docs/performance.md, "Channels-last convolutions"): the A2C update and OP-RL's WeightUpdate on Doom
-    are mostly that backward pass."""
-
-    def __init__(self, *layers: nn.Module):
-        super().__init__(*layers)
-        in_memory_order(self, torch.channels_last)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.contiguous(memory_format=torch.channels_last)
-        for layer in self:
-            x = layer(x)
-        return x
-
-
-def in_memory_order(module: nn.Module, order: torch.memory_format) -> nn.Module:
-    """`module` with its 4-D parameters (convolution filters) laid out in `order`, in place."""
-    for param in module.parameters():
-        if param.dim() == 4:
-            param.data = param.data.contiguous(memory_format=order)
-    return module
-
-
-def conv_stack(channels: int, cnn: str) -> ConvStack:
+def conv_stack(channels: int, cnn: str) -> nn.Sequential:
     """`small`: 2 conv layers (16, 32 filters), the cheap default (ARCHITECTURE.md, Measured facts: ~1,580
     env steps/s with an LSTM on 2 cores); `nature`: the 3-layer DQN-Nature CNN (~950 env steps/s)."""
     if cnn == "small":
-        return ConvStack(
+        return nn.Sequential(
             nn.Conv2d(channels, 16, 8, stride=4), nn.ReLU(), nn.Conv2d(16, 32, 4, stride=2), nn.ReLU(), nn.Flatten()
         )
     if cnn == "nature":
-        return ConvStack(
+        return nn.Sequential(
             nn.Conv2d(channels, 32, 8, stride=4), nn.ReLU(),
             nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
             nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(), nn.Flatten(),
