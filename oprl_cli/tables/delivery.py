@@ -272,7 +272,8 @@ def delivery_tables(
             ablation_table(tracker, ablation),
         )
         notes += ablation.notes
-    balancer_cells = col.grid("oprl") + (list(ablation.cells.values()) if ablation else [])
+    # with --oprl the chosen grid's runs are drawn under their own grid's name (it is among the ablation's)
+    balancer_cells = (col.grid("oprl") if oprl == "oprl" else []) + (list(ablation.cells.values()) if ablation else [])
     balanced = plot_balancer(
         tracker,
         balancer_cells,
