@@ -335,7 +335,8 @@ def _standing_for_oprl(baselines: Collected, ablation: Collected | None, grid: s
         raise ConfigError(f"--oprl {grid!r}: the grid has no finished run at this budget and these seeds")
     cells = {key: cell for key, cell in baselines.cells.items() if key[0] != "oprl"}
     cells.update({("oprl", c.setting): dataclasses.replace(c, grid="oprl") for c in chosen})
-    notes = [n for n in baselines.notes if not n.startswith("missing run: delivery__oprl__")]
+    replaced = {f"missing run: {name}" for cell in baselines.grid("oprl") for name in cell.missing}
+    notes = [n for n in baselines.notes if n not in replaced]  # the chosen grid's are the ablation's notes
     return dataclasses.replace(baselines, cells=cells, notes=notes)
 
 
