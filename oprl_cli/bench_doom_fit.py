@@ -6,8 +6,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
-
 from oprl_cli.bench_base import Figure, Sizes
 from oprl_cli.config import RunConfig
 
@@ -22,18 +20,13 @@ GRIDS = ("oprl", "oprl-lbfgs")
 def _fit_seconds(cfg: RunConfig, repeats: int) -> tuple[list[float], dict[str, float]]:
     """Seconds of one WeightUpdate (`OPRL.update`: pairs, the fit, the diagnostics, the convex reference,
     retention) of a fresh net on the committed buffer with `cfg`'s OP-RL settings."""
-    import torch
-
-    from oprl_cli.balance.oprl import OPRL
-    from oprl_cli.balance.probe import load_buffer
+    from oprl_cli.balance.probe import fresh_on_buffer
     from oprl_cli.registry import probe
 
     info = probe("doom")
     times, metrics = [], {}
     for seed in range(repeats):
-        torch.manual_seed(seed)
-        scheme = OPRL(cfg.scheme.oprl, info, np.random.default_rng(seed))
-        scheme.buffer = load_buffer(BUFFER)
+        scheme = fresh_on_buffer(cfg.scheme.oprl, info, BUFFER, seed)
         start = time.perf_counter()
         metrics = scheme.update()
         times.append(time.perf_counter() - start)

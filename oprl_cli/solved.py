@@ -28,7 +28,7 @@ from oprl_cli.balance import make_scheme
 from oprl_cli.balance.base import RewardScheme
 from oprl_cli.balance.diagnostics import bin_name, state_bins
 from oprl_cli.balance.oprl import OPRL
-from oprl_cli.balance.probe import load_buffer
+from oprl_cli.balance.probe import fresh_on_buffer, load_buffer
 from oprl_cli.collect import Collected
 from oprl_cli.config import ConfigError, RunConfig
 from oprl_cli.registry import built_info, make_env
@@ -121,9 +121,7 @@ def buffer_rows(
     for grid, cfg in fits.items():
         solved, gaps = [], []
         for seed in range(refit_seeds):
-            torch.manual_seed(seed)
-            net = OPRL(cfg.scheme.oprl, info, np.random.default_rng(seed))
-            net.buffer = load_buffer(buffer)
+            net = fresh_on_buffer(cfg.scheme.oprl, info, buffer, seed)
             gaps.append(net.update()["balancer/reference_gap_rel"])  # one WeightUpdate of a fresh net
             solved.append(_solve(cfg, scheme_weights(net)))
         rows.append(_row(f"{grid} fit on {buffer.name} ({refit_seeds} fresh nets)", "", cfg, solved, None, gaps))

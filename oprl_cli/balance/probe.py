@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -20,6 +21,10 @@ from oprl_cli.balance.buffer import TrajectoryBuffer
 from oprl_cli.balance.op_pareto import by_absolute_clause
 from oprl_cli.config import CLAUSES, ConfigError, OPRLConfig
 from oprl_cli.obs import concat, index
+
+if TYPE_CHECKING:
+    from oprl_cli.balance.oprl import OPRL
+    from oprl_cli.env_info import EnvInfo
 
 
 def save_buffer(checkpoint: Path, out: Path) -> int:
@@ -61,6 +66,18 @@ def load_buffer(path: Path) -> TrajectoryBuffer:
     return buffer
 
 
+def fresh_on_buffer(cfg: OPRLConfig, info: EnvInfo, path: Path, seed: int) -> OPRL:
+    """A freshly initialised OP-RL scheme (torch and its pair RNG seeded with `seed`) holding a fresh copy
+    of the buffer saved at `path`: its `update()` is one WeightUpdate of a new net on that buffer (and
+    retains its top K afterwards, so every refit takes its own copy)."""
+    from oprl_cli.balance.oprl import OPRL
+
+    torch.manual_seed(seed)
+    scheme = OPRL(cfg, info, np.random.default_rng(seed))
+    scheme.buffer = load_buffer(path)
+    return scheme
+
+
 def refit_by_clause(
     path: Path, env: str, seeds: int = 3, cfg: OPRLConfig | None = None, clause_settings: list[str] | None = None
 ) -> pd.DataFrame:
@@ -71,7 +88,6 @@ def refit_by_clause(
     `env` at its default settings (its observation bounds scale the net's input), as the runs of the
     shipped grids are; a buffer of a run with other env settings would be fitted with that run's inputs
     scaled differently."""
-    from oprl_cli.balance.oprl import OPRL
     from oprl_cli.registry import probe
 
     info, base = probe(env), cfg or OPRLConfig()
@@ -81,9 +97,7 @@ def refit_by_clause(
     rows = []
     for clauses in clause_settings or CLAUSES:
         for seed in range(seeds):
-            torch.manual_seed(seed)
-            scheme = OPRL(dataclasses.replace(base, clauses=clauses), info, np.random.default_rng(seed))
-            scheme.buffer = load_buffer(path)  # a fresh copy: update() retains its top K afterwards
+            scheme = fresh_on_buffer(dataclasses.replace(base, clauses=clauses), info, path, seed)
             metrics = scheme.update()
             fitted = {"op-pareto": len(pairs), "absolute": int(absolute.sum()), "pareto-only": int((~absolute).sum())}
             prefix = f"/{scheme.feature.name}_" if scheme.feature else "/"
