@@ -36,13 +36,15 @@ def _fit_seconds(cfg: RunConfig, repeats: int) -> tuple[list[float], dict[str, f
 def bench_doom_fit(sizes: Sizes) -> list[Figure]:
     import torch
 
+    from oprl_cli.balance.probe import load_buffer
     from oprl_cli.experiments import expand
 
-    cfgs = {grid: cfg for grid, cfg in expand("doom", "medium", 1, only=list(GRIDS))}
+    buffer = load_buffer(BUFFER)
+    size = f"{len(buffer):,} trajectories, {len(buffer.pack().actions):,} rewarding steps"
     figures = []
     before = torch.get_num_threads()
     try:
-        for grid, cfg in cfgs.items():
+        for grid, cfg in expand("doom", "medium", 1, only=list(GRIDS)):
             torch.set_num_threads(cfg.torch_threads)  # the trainer's threads: the balancer runs with them
             times, metrics = _fit_seconds(cfg, sizes.repeats)
             oprl = cfg.scheme.oprl
@@ -54,7 +56,7 @@ def bench_doom_fit(sizes: Sizes) -> list[Figure]:
                     f"OP-RL WeightUpdate on the committed Doom buffer, grid {grid} ({fit})",
                     "s",
                     times,
-                    notes=f"392 trajectories, 1,343 rewarding steps; {cfg.torch_threads} torch threads"
+                    notes=f"{size}; {cfg.torch_threads} torch threads"
                     + (f"; {evaluations:.0f} loss evaluations" if evaluations else ""),
                 )
             )
