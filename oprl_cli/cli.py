@@ -326,6 +326,13 @@ def compare(
     seeds: Annotated[
         int | None, typer.Option(help="Use seeds 0..N-1 \\[default: the env's seeds in experiments.toml].")
     ] = None,
+    seed: Annotated[
+        list[int] | None,
+        typer.Option(
+            help="Run only this seed (repeatable; instead of --seeds), e.g. a third seed whose first two live in "
+            "another store or an archive."
+        ),
+    ] = None,
     budget: Annotated[
         str,
         typer.Option(help="Budget from experiments.toml (shipped: quick, medium, paper; delivery also first-look)."),
@@ -374,7 +381,7 @@ def compare(
         raise fail("--workers is for the local backend; with --backend ray set --cpus-per-child")
     try:
         overrides = main_override(env, main)
-        children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments, overrides, what)]
+        children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments, overrides, what, seed)]
         tracker = open_tracker(tracking_uri)
         runner = RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
     except ConfigError as exc:

@@ -241,6 +241,7 @@ def expand(
     experiments: Path | None = None,
     overrides: dict[str, Any] | None = None,
     comparison: str = "baselines",
+    seed_only: list[int] | None = None,
 ) -> list[tuple[str, RunConfig]]:
     """Every (grid name, config) of the env's grids of `comparison` x settings x seeds, validated up front.
 
@@ -249,6 +250,8 @@ def expand(
         only: the grids to run (default: all), each `GRID` (every setting) or `GRID:SETTING` (one setting,
             named as in run names and tables: gamma0.95, w0.5-0.5, eq10-delta9, M300-K150).
         overrides: settings applied to every child, above the grids (the CLI's `--main`).
+        seed_only: run exactly these seeds instead (the CLI's repeatable `--seed`): e.g. a third seed of a
+            sweep whose first two live in another store or an archive.
     """
     exp = _env_experiments(env, experiments)
     grids = {name: g for name, g in exp.grids.items() if g.comparison == comparison}
@@ -272,7 +275,19 @@ def expand(
             whole.add(name)
     if seeds is not None and seeds < 1:
         raise ConfigError(f"--seeds {seeds}: must be >= 1")
-    seed_list = tuple(range(seeds)) if seeds is not None else exp.seeds
+    if seed_only is not None:
+        if seeds is not None:
+            raise ConfigError(f"--seeds {seeds} and --seed {seed_only[0]}: give one of them, not both")
+        bad = [s for s in seed_only if s < 0]
+        if bad:
+            raise ConfigError(f"--seed {bad[0]}: must be >= 0")
+    seed_list = (
+        tuple(dict.fromkeys(seed_only))
+        if seed_only is not None
+        else tuple(range(seeds))
+        if seeds is not None
+        else exp.seeds
+    )
     children = []
     for name, grid in grids.items():
         if only and name not in whole | set(asked):

@@ -147,6 +147,16 @@ def test_only_picks_whole_grids_or_single_settings():
         expand("delivery", "quick", 1, ["main:"], EXPERIMENTS)
 
 
+def test_seed_runs_exactly_the_seeds_named():
+    # a third seed for a sweep whose first two seeds live in another store or archive: only seed 2 runs
+    names = [cfg.run_name for _, cfg in expand("delivery", "quick", only=["main:gamma0.95"], seed_only=[2, 2])]
+    assert names == ["delivery__main__gamma0.95__s2"]
+    with pytest.raises(ConfigError, match="--seeds 3 and --seed 2: give one of them, not both"):
+        expand("delivery", "quick", 3, seed_only=[2])
+    with pytest.raises(ConfigError, match="--seed -1: must be >= 0"):
+        expand("delivery", "quick", seed_only=[-1])
+
+
 def test_experiments_file_errors_name_the_file_and_line(tmp_path):
     bad = tmp_path / "experiments.toml"
     bad.write_text("[delivery.budgets.quick]\ntotal_steps = = 3\n")
