@@ -41,24 +41,76 @@ def _single_env_sps(cfg, steps: int) -> float:
     return random_policy_rate(make_env(cfg), steps)
 
 
+def _core_times(cores: list[int]) -> tuple[float, float] | None:
+    """(busy, total) jiffies of `cores` so far, from /proc/stat (None where there is none: not Linux).
+    Idle and iowait count as not busy; every process on the core counts, ours or not."""
+    try:
+        with open("/proc/stat") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return None
+    busy = total = 0.0
+    wanted = {f"cpu{c}" for c in cores}
+    for line in lines:
+        name, *fields = line.split()
+        if name in wanted:
+            values = [float(v) for v in fields[:8]]  # user nice system idle iowait irq softirq steal
+            total += sum(values)
+            busy += sum(values) - values[3] - values[4]
+    return busy, total
+
+
 def _trainer_sps(cfg) -> tuple[float, dict[str, float]]:
-    """Env steps/s of the training loop alone (no tracking; evaluation excluded) and its time shares."""
+    """Env steps/s of the training loop alone (no tracking; evaluation excluded) and its time shares, with
+    `cores_busy`: the share of the usable cores' time that something ran during the loop (the ceiling on
+    what overlapping its phases can add is 1 / cores_busy)."""
     from oprl_cli.trainer import train
 
     shares: dict[str, list[float]] = {}
+    cores = sorted(os.sched_getaffinity(0))
+    marks: list[tuple[float, float] | None] = []
 
     def log(metrics: dict[str, float], step: int) -> None:
+        if not marks:  # the first log: the envs are up and the loop is running (engine start-up excluded)
+            marks.append(_core_times(cores))
         for k, v in metrics.items():
             if k.startswith("perf/share_"):
                 shares.setdefault(k.removeprefix("perf/share_"), []).append(v)
 
     result = train(cfg, log)
-    return result.env_steps / result.wall_seconds, {k: float(np.mean(v)) for k, v in shares.items()}
+    out = {k: float(np.mean(v)) for k, v in shares.items()}
+    end = _core_times(cores)
+    if marks and marks[0] is not None and end is not None and end[1] > marks[0][1]:
+        out["cores_busy"] = (end[0] - marks[0][0]) / (end[1] - marks[0][1])
+    return result.env_steps / result.wall_seconds, out
 
 
-def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
-    """(median seconds per learner update, env steps per update) with a full replay / real rollout."""
+def _vec_env_sps(cfg, vector_steps: int, n_actions: int) -> float:
+    """Env steps/s of the run's vector env alone (its env workers, pipes and batching; uniform random
+    actions, no policy): what the loop's env phase could reach if nothing else ran."""
+    from oprl_cli.vec_env import make_vec_env
+
+    venv = make_vec_env(cfg)
+    try:
+        venv.reset(seed=cfg.seed)
+        actions = np.random.default_rng(cfg.seed).integers(n_actions, size=(vector_steps, cfg.n_envs))
+        start = time.perf_counter()
+        for a in actions:
+            venv.step(a)
+        elapsed = time.perf_counter() - start
+    finally:
+        venv.close()
+    return vector_steps * cfg.n_envs / elapsed
+
+
+def _learner_ceiling(cfg, repeats: int) -> tuple[float, float, float | None]:
+    """(median seconds per learner update, env steps per update, and for A2C the median seconds of the
+    update's forward pass alone: the rollout's `sequence` without grad) with a full replay / real rollout."""
+    import torch
+
     from oprl_cli import obs as obs_util
+    from oprl_cli.learners.a2c import A2C
+    from oprl_cli.learners.base import SingleMember
     from oprl_cli.trainer import build
     from oprl_cli.vec_env import make_vec_env, stack_steps
 
@@ -75,9 +127,16 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
         before, steps = steps, steps + cfg.n_envs
         if learner.updates_due(0, before, steps) and (cfg.learner != "dqn" or steps >= 5_000):
             break
-    times = []
+    times, forwards = [], []
     for _ in range(repeats):
         batch = learner.next_batch(0)
+        if cfg.learner == "a2c":  # the same rollout's forward pass, before the update changes the net
+            assert isinstance(learner, SingleMember) and isinstance(learner.learner, A2C)  # build: A2C runs alone
+            rollout, net = batch, learner.learner.net
+            start = time.perf_counter()
+            with torch.no_grad():
+                net.sequence(rollout.obs, rollout.initial_state, rollout.starts)
+            forwards.append(time.perf_counter() - start)
         start = time.perf_counter()
         learner.update({0: batch}, [scheme])
         times.append(time.perf_counter() - start)
@@ -92,7 +151,7 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float]:
         per_update = cfg.a2c.n_steps * cfg.n_envs
     else:
         per_update = cfg.dqn.train_freq / cfg.dqn.gradient_steps
-    return float(np.median(times)), float(per_update)
+    return float(np.median(times)), float(per_update), float(np.median(forwards)) if forwards else None
 
 
 def bench_delivery(sizes: Sizes) -> list[Figure]:
@@ -102,7 +161,7 @@ def bench_delivery(sizes: Sizes) -> list[Figure]:
     figures.append(Figure("delivery", "raw env, 1 env (random actions)", "env steps/s", single))
     vec = [_raw_env_sps(cfg, sizes.env_steps, 8) for _ in range(sizes.repeats)]
     figures.append(Figure("delivery", "raw env, SyncVecEnv of 8", "env steps/s", vec))
-    seconds, per_update = _learner_ceiling(cfg, sizes.update_repeats)
+    seconds, per_update, _ = _learner_ceiling(cfg, sizes.update_repeats)
     ceiling = per_update / seconds
     figures.append(
         Figure(
@@ -169,6 +228,21 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
     else:
         raw_limit, raw_name = float(np.median(one)), "raw env, 1 pinned process"
     default = resolve("doom", "quick", _doom_main(sizes))
+    from envs.doom.env import ACTIONS
+
+    # the run's vector env alone (env workers, pipes, 8 engines a worker): the loop's env phase at best
+    vec = [_vec_env_sps(default, sizes.doom_env_steps // default.n_envs, len(ACTIONS)) for _ in range(sizes.repeats)]
+    figures.append(
+        Figure(
+            "doom",
+            f"vector env alone ({default.n_envs} envs over {default.env_workers} env workers, random actions)",
+            "env steps/s",
+            vec,
+            raw_name,
+            raw_limit,
+            "no policy: what pipes, batching and several engines a worker cost against one engine a core",
+        )
+    )
     # issue 8's cut: a second torch thread for the learner while the env workers wait (with OpenMP's idle
     # spin shortened, oprl_cli/__init__.py); one thread, the setting before the cut, is measured beside it
     variants = [(f"torch_threads={default.torch_threads}", default)]
@@ -176,15 +250,17 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
         variants.append(("torch_threads=1", resolve("doom", "quick", {**_doom_main(sizes), "torch_threads": 1})))
     ceilings = {}
     for label, cfg in variants:
-        seconds, per_update = _learner_ceiling(cfg, max(5, sizes.update_repeats // 5))
+        seconds, per_update, forward = _learner_ceiling(cfg, max(5, sizes.update_repeats // 5))
         ceilings[label] = per_update / seconds
+        split = f", its forward pass {forward * 1000:.1f} ms ({forward / seconds:.0%})" if forward else ""
         figures.append(
             Figure(
                 "doom",
                 f"A2C learner ceiling, {label} (update alone x env steps per update)",
                 "env steps/s",
                 [ceilings[label]],
-                notes=f"one update ({cfg.a2c.n_steps} steps x {cfg.n_envs} envs) {seconds * 1000:.1f} ms median",
+                notes=f"one update ({cfg.a2c.n_steps} steps x {cfg.n_envs} envs) {seconds * 1000:.1f} ms median"
+                + split,
             )
         )
     # interleaved (A, B, A, B, ...): a slower spell of this shared machine hits both settings alike
@@ -194,6 +270,7 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
             runs[label].append(_trainer_sps(cfg))
     for label, cfg in variants:
         sps = [r[0] for r in runs[label]]
+        busy = [r[1].pop("cores_busy") for r in runs[label] if "cores_busy" in r[1]]
         shares = {k: float(np.mean([r[1].get(k, 0.0) for r in runs[label]])) for k in runs[label][0][1]}
         top = ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
         note = f"16 envs, {cfg.env_workers} env workers; loop time: {top}; target >= 1,500 env steps/s"
@@ -210,6 +287,18 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
                 ceilings[label],
             )  # fmt: skip
         )
+        if busy:  # issue 36, item 2: what overlapping the loop's phases (env, act, update) could add at most
+            top_busy = float(np.median(busy))
+            figures.append(
+                Figure(
+                    "doom",
+                    f"cores busy during the A2C trainer loop (main), {label}",
+                    "share",
+                    busy,
+                    notes=f"{len(cores)} cores, /proc/stat; overlap can speed the loop up by at most "
+                    f"1 / busy = {1 / top_busy:.2f}x (~{np.median(sps) / top_busy:,.0f} env steps/s)",
+                )
+            )
     if len(variants) == 2:
         (new_label, _), (old_label, _) = variants
         ratio = float(np.median([r[0] for r in runs[new_label]]) / np.median([r[0] for r in runs[old_label]]))

@@ -1,11 +1,15 @@
-"""`oprl bench`'s pieces that need no timing: the fitted growth exponent on planted timings, an unknown
-section. The bench end to end (its cheapest section into a real store, the whole-sweep section) is in the
+"""`oprl bench`'s pieces that need no timing: the fitted growth exponent on planted timings, the cores-busy
+share of a known load, an unknown section. The bench end to end (its cheapest section into a real store, the whole-sweep section) is in the
 slow tier: tests/slow/test_bench_runs.py."""
+
+import os
+import time
 
 import pytest
 from conftest import one_line_error, oprl
 
 from oprl_cli.bench import growth_exponent
+from oprl_cli.bench_envs import _core_times
 
 
 def test_the_growth_exponent_of_planted_timings_is_their_power():
@@ -13,6 +17,28 @@ def test_the_growth_exponent_of_planted_timings_is_their_power():
     assert growth_exponent(sizes, [2e-7 * m**2 for m in sizes]) == pytest.approx(2.0)
     assert growth_exponent(sizes, [5e-3 * m for m in sizes]) == pytest.approx(1.0)
     assert growth_exponent(sizes, [0.25] * 4) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="cores busy is read from Linux's /proc/stat")
+def test_cores_busy_counts_a_core_kept_busy():
+    # this process pinned to one core and spinning: that core is busy nearly all of the window (other
+    # processes on it only add to busy), and the share is a fraction of the window
+    core = min(os.sched_getaffinity(0))
+    before_affinity = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {core})
+    try:
+        start = _core_times([core])
+        assert start is not None
+        end_at = time.perf_counter() + 0.5
+        while time.perf_counter() < end_at:
+            pass
+        end = _core_times([core])
+    finally:
+        os.sched_setaffinity(0, before_affinity)
+    assert end is not None
+    busy, total = end[0] - start[0], end[1] - start[1]
+    assert total > 0
+    assert 0.8 <= busy / total <= 1.0
 
 
 def test_bench_refuses_an_unknown_section(fresh_store):
