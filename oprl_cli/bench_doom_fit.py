@@ -24,13 +24,14 @@ def _fit_seconds(cfg: RunConfig, repeats: int) -> tuple[list[float], dict[str, f
     from oprl_cli.registry import probe
 
     info = probe("doom")
-    times, metrics = [], {}
+    times, fits, metrics = [], [], {}
     for seed in range(repeats):
         scheme = fresh_on_buffer(cfg.scheme.oprl, info, BUFFER, seed)
         start = time.perf_counter()
         metrics = scheme.update()
         times.append(time.perf_counter() - start)
-    return times, metrics
+        fits.append(metrics["perf/balancer_fit_seconds"])
+    return times, {**metrics, "fit_share": sum(fits) / sum(times)}
 
 
 def bench_doom_fit(sizes: Sizes) -> list[Figure]:
@@ -57,7 +58,8 @@ def bench_doom_fit(sizes: Sizes) -> list[Figure]:
                     "s",
                     times,
                     notes=f"{size}; {cfg.torch_threads} torch threads"
-                    + (f"; {evaluations:.0f} loss evaluations" if evaluations else ""),
+                    + (f"; {evaluations:.0f} loss evaluations" if evaluations else "")
+                    + f"; the fit itself {metrics['fit_share']:.0%} of it (the rest: pairs, diagnostics, reference)",
                 )
             )
     finally:

@@ -381,7 +381,9 @@ def compare(
         raise fail("--workers is for the local backend; with --backend ray set --cpus-per-child")
     try:
         overrides = main_override(env, main)
-        children = [Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments, overrides, what, seed)]
+        children = [
+            Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments, overrides, what, seed)
+        ]
         tracker = open_tracker(tracking_uri)
         runner = RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
     except ConfigError as exc:

@@ -102,6 +102,8 @@ def test_a_weight_update_logs_the_nets_end_loss_beside_the_reference_it_cannot_b
     gap = metrics["balancer/loss_end"] - metrics["balancer/reference_loss"]
     assert metrics["balancer/reference_gap"] == pytest.approx(gap)
     assert 0.0 < metrics["balancer/min_rewarded_w"] < 1.0
+    # the fit's own time is a part of the WeightUpdate's (what `oprl bench` splits the balancer's cost by)
+    assert 0.0 < metrics["perf/balancer_fit_seconds"] <= metrics["perf/balancer_seconds"]
 
 
 def _planted_two_state_fit(cfg: OPRLConfig, seed: int) -> tuple[OPRL, dict[str, float]]:

@@ -115,10 +115,12 @@ class OPRL(RewardScheme):
             self.optimizer = self._new_optimizer()
         metrics: dict[str, float] = {}
         fitted = self.fitted_pairs(returns, pairs)
+        t_fit = time.perf_counter()
         if len(fitted):  # no strictly ordered pair, no loss (rather than a NaN that would read as divergence)
             metrics.update(
                 fit(lambda ids: self.learned_returns(packed, ids), self.optimizer, fitted, self.cfg, self.rng)
             )
+        metrics["perf/balancer_fit_seconds"] = time.perf_counter() - t_fit  # eq. (9)'s fit alone, no diagnostics
         with torch.no_grad():  # the fitted net's returns: its end-of-fit loss and its pair accuracy read them
             learned = self.learned_returns(packed, np.arange(len(self.buffer)))
         if len(fitted):
