@@ -9,7 +9,7 @@ from typing import Any
 import pandas as pd
 
 from oprl_cli import paper
-from oprl_cli.ablation import plot_balancer
+from oprl_cli.ablation import REFERENCE_TOLERANCE, last_reference_gap, plot_balancer, share_near_reference
 from oprl_cli.collect import MISSING, Cell, Collected, collect
 from oprl_cli.config import RunConfig
 from oprl_cli.stats import fmt_interval
@@ -98,14 +98,18 @@ def doom_baselines(col: Collected) -> pd.DataFrame:
 
 def doom_weights(tracker: RunSource, col: Collected) -> pd.DataFrame:
     """Per OP-RL run, the learned weights along its greedy episodes (issue 16's Doom targets: weights that
-    are not constant, std >= 0.1 over the rewarded steps; w_km rising with health, as in Fig. 10)."""
+    are not constant, std >= 0.1 over the rewarded steps; w_km rising with health, as in Fig. 10), with
+    how close its fits came to eq. (9)'s convex reference (issue 35): the share of its WeightUpdates within
+    2%, and the last one's gap (the fit whose weights the greedy episodes read)."""
     rows = []
     for cell in _oprl_cells(col):
         for _, run in cell.runs.sort_values("seed").iterrows():
             trace = pd.read_csv(io.StringIO(tracker.download_text(run["run_id"], "eval_trace.csv")))
             hit = trace[(trace[[f"r_{name}" for name in DOOM_OBJECTIVES]] > 0).any(axis=1)]
             low, high = hit[hit["health"] < 50]["w_kills"], hit[hit["health"] >= 50]["w_kills"]
-            corr = hit["health"].corr(hit["w_kills"]) if len(hit) > 2 and hit["w_kills"].std() > 0 else float("nan")
+            # weights flat to two decimals (a saturated softmax) have no trend to read: no correlation
+            flat = len(hit) <= 2 or hit["w_kills"].std() < 0.01
+            corr = float("nan") if flat else hit["health"].corr(hit["w_kills"])
             row: dict[str, Any] = {"setting": cell.setting, "seed": int(run["seed"]), "rewarded steps": len(hit)}
             for name in DOOM_OBJECTIVES:
                 row[f"w_{name} mean"] = _two(hit[f"w_{name}"].mean())
@@ -113,6 +117,9 @@ def doom_weights(tracker: RunSource, col: Collected) -> pd.DataFrame:
             row["w_kills, health < 50"] = _two(low.mean())
             row["w_kills, health >= 50"] = _two(high.mean())
             row["corr(health, w_kills)"] = _two(corr)
+            share, last = share_near_reference(tracker, run["run_id"]), last_reference_gap(tracker, run["run_id"])
+            row[f"fits within {REFERENCE_TOLERANCE:.0%} of eq. (9)'s optimum"] = _two(share)
+            row["last fit above it"] = MISSING if pd.isna(last) else f"{last:+.1%}"
             rows.append(row)
     return pd.DataFrame(rows) if rows else pd.DataFrame({"setting": [MISSING]})
 

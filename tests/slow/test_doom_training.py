@@ -93,6 +93,7 @@ def test_a_doom_sweep_trains_a2c_with_oprl_and_main_only_then_records_and_tabula
     weights = (out / "doom" / "weights.md").read_text()
     row = re.search(r"\| M4-K2\s+\|\s+0 \|\s+(\d+) \|", weights)
     assert row and "corr(health, w_kills)" in weights, weights
+    assert "fits within 2% of eq. (9)'s optimum" in weights and "last fit above it" in weights  # issue 35
     assert (out / "doom" / "balancer.png").exists()
 
 
