@@ -32,18 +32,15 @@ def _history_max(tracker: RunSource, run_id: str, key: str) -> float:
     return max((value for _, value in tracker.metric_history(run_id, key)), default=float("nan"))
 
 
-def share_near_reference(tracker: RunSource, run_id: str) -> float:
-    """Share of the run's WeightUpdates whose fit ended within REFERENCE_TOLERANCE of eq. (9)'s convex
-    reference, or below it (`balancer/reference_gap_rel`; NaN for runs made before it was logged)."""
-    gaps = [value for _, value in tracker.metric_history(run_id, "balancer/reference_gap_rel")]
-    return float(np.mean([gap <= REFERENCE_TOLERANCE for gap in gaps])) if gaps else math.nan
-
-
-def last_reference_gap(tracker: RunSource, run_id: str) -> float:
-    """How far above eq. (9)'s convex reference the run's LAST WeightUpdate ended, relative (the fit whose
-    weights the greedy evaluation reads; NaN for runs made before it was logged)."""
-    gaps = sorted(tracker.metric_history(run_id, "balancer/reference_gap_rel"))
-    return float(gaps[-1][1]) if gaps else math.nan
+def reference_fits(tracker: RunSource, run_id: str) -> tuple[float, float]:
+    """From the run's `balancer/reference_gap_rel` (NaN, NaN for runs made before it was logged): the share
+    of its WeightUpdates whose fit ended within REFERENCE_TOLERANCE of eq. (9)'s convex reference, or below
+    it, and how far above it the LAST one ended (the fit whose weights the greedy evaluation reads)."""
+    history = sorted(tracker.metric_history(run_id, "balancer/reference_gap_rel"))
+    if not history:
+        return math.nan, math.nan
+    gaps = [value for _, value in history]
+    return float(np.mean([gap <= REFERENCE_TOLERANCE for gap in gaps])), float(gaps[-1])
 
 
 def _greedy_charge_weights(tracker: RunSource, run_id: str, capacity: int) -> tuple[float, float, float]:
@@ -110,7 +107,7 @@ def ablation_table(tracker: RunSource, col: Collected) -> pd.DataFrame:
                 f"w_c at charges, battery <= {LOW_BATTERY}": _fmt([w[1] for w in weights]),
                 "w_c at charges, full battery": _fmt([w[2] for w in weights]),
                 "largest logit gap": _fmt([_history_max(tracker, r, "balancer/logit_gap_max") for r in ids]),
-                "fits within 2% of eq. (9)'s optimum": _fmt([share_near_reference(tracker, r) for r in ids]),
+                "fits within 2% of eq. (9)'s optimum": _fmt([reference_fits(tracker, r)[0] for r in ids]),
             }
         )
     return pd.DataFrame([*rows, paper_row()])

@@ -132,10 +132,9 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float, float | None]:
         batch = learner.next_batch(0)
         if cfg.learner == "a2c":  # the same rollout's forward pass, before the update changes the net
             assert isinstance(learner, SingleMember) and isinstance(learner.learner, A2C)  # build: A2C runs alone
-            rollout, net = batch, learner.learner.net
             start = time.perf_counter()
             with torch.no_grad():
-                net.sequence(rollout.obs, rollout.initial_state, rollout.starts)
+                learner.learner.net.sequence(batch.obs, batch.initial_state, batch.starts)
             forwards.append(time.perf_counter() - start)
         start = time.perf_counter()
         learner.update({0: batch}, [scheme])
@@ -209,6 +208,7 @@ def bench_delivery(sizes: Sizes) -> list[Figure]:
 
 # -- Doom ----------------------------------------------------------------------------------------------------
 def bench_doom(sizes: Sizes) -> list[Figure]:
+    from envs.doom.env import ACTIONS
     from envs.doom.report import parallel_steps_per_second
     from oprl_cli.experiments import resolve
 
@@ -228,8 +228,6 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
     else:
         raw_limit, raw_name = float(np.median(one)), "raw env, 1 pinned process"
     default = resolve("doom", "quick", _doom_main(sizes))
-    from envs.doom.env import ACTIONS
-
     # the run's vector env alone (env workers, pipes, 8 engines a worker): the loop's env phase at best
     vec = [_vec_env_sps(default, sizes.doom_env_steps // default.n_envs, len(ACTIONS)) for _ in range(sizes.repeats)]
     figures.append(

@@ -275,19 +275,14 @@ def expand(
             whole.add(name)
     if seeds is not None and seeds < 1:
         raise ConfigError(f"--seeds {seeds}: must be >= 1")
+    seed_list = exp.seeds if seeds is None else tuple(range(seeds))
     if seed_only is not None:
         if seeds is not None:
             raise ConfigError(f"--seeds {seeds} and --seed {seed_only[0]}: give one of them, not both")
         bad = [s for s in seed_only if s < 0]
         if bad:
             raise ConfigError(f"--seed {bad[0]}: must be >= 0")
-    seed_list = (
-        tuple(dict.fromkeys(seed_only))
-        if seed_only is not None
-        else tuple(range(seeds))
-        if seeds is not None
-        else exp.seeds
-    )
+        seed_list = tuple(dict.fromkeys(seed_only))
     children = []
     for name, grid in grids.items():
         if only and name not in whole | set(asked):

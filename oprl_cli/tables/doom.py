@@ -9,7 +9,7 @@ from typing import Any
 import pandas as pd
 
 from oprl_cli import paper
-from oprl_cli.ablation import REFERENCE_TOLERANCE, last_reference_gap, plot_balancer, share_near_reference
+from oprl_cli.ablation import REFERENCE_TOLERANCE, plot_balancer, reference_fits
 from oprl_cli.collect import MISSING, Cell, Collected, collect
 from oprl_cli.config import RunConfig
 from oprl_cli.stats import fmt_interval
@@ -117,7 +117,7 @@ def doom_weights(tracker: RunSource, col: Collected) -> pd.DataFrame:
             row["w_kills, health < 50"] = _two(low.mean())
             row["w_kills, health >= 50"] = _two(high.mean())
             row["corr(health, w_kills)"] = _two(corr)
-            share, last = share_near_reference(tracker, run["run_id"]), last_reference_gap(tracker, run["run_id"])
+            share, last = reference_fits(tracker, run["run_id"])
             row[f"fits within {REFERENCE_TOLERANCE:.0%} of eq. (9)'s optimum"] = _two(share)
             row["last fit above it"] = MISSING if pd.isna(last) else f"{last:+.1%}"
             rows.append(row)
