@@ -13,6 +13,20 @@ from oprl_cli.bench_doom_fit import bench_doom_fit
 
 
 # -- charging & delivery -------------------------------------------------------------------------------------
+def _random_steps_sps(venv, n_actions: int, vector_steps: int, seed: int) -> float:
+    """Env steps/s of `venv` stepped with uniform random actions (no policy), timed after its reset; closes it."""
+    try:
+        venv.reset(seed=seed)
+        actions = np.random.default_rng(seed).integers(n_actions, size=(vector_steps, venv.num_envs))
+        start = time.perf_counter()
+        for a in actions:
+            venv.step(a)
+        elapsed = time.perf_counter() - start
+    finally:
+        venv.close()
+    return vector_steps * venv.num_envs / elapsed
+
+
 def _raw_env_sps(cfg, steps: int, n_envs: int) -> float:
     from gymnasium import spaces
 
@@ -20,18 +34,9 @@ def _raw_env_sps(cfg, steps: int, n_envs: int) -> float:
     from oprl_cli.vec_env import SyncVecEnv
 
     venv = SyncVecEnv([lambda: make_env(cfg)] * n_envs)
-    venv.reset(seed=0)
-    rng = np.random.default_rng(0)
     space = venv.envs[0].action_space
     assert isinstance(space, spaces.Discrete)  # charging & delivery's moves
-    n = int(space.n)
-    actions = rng.integers(n, size=(steps // n_envs, n_envs))
-    start = time.perf_counter()
-    for a in actions:
-        venv.step(a)
-    elapsed = time.perf_counter() - start
-    venv.close()
-    return steps // n_envs * n_envs / elapsed
+    return _random_steps_sps(venv, int(space.n), steps // n_envs, seed=0)
 
 
 def _single_env_sps(cfg, steps: int) -> float:
@@ -90,17 +95,7 @@ def _vec_env_sps(cfg, vector_steps: int, n_actions: int) -> float:
     actions, no policy): what the loop's env phase could reach if nothing else ran."""
     from oprl_cli.vec_env import make_vec_env
 
-    venv = make_vec_env(cfg)
-    try:
-        venv.reset(seed=cfg.seed)
-        actions = np.random.default_rng(cfg.seed).integers(n_actions, size=(vector_steps, cfg.n_envs))
-        start = time.perf_counter()
-        for a in actions:
-            venv.step(a)
-        elapsed = time.perf_counter() - start
-    finally:
-        venv.close()
-    return vector_steps * cfg.n_envs / elapsed
+    return _random_steps_sps(make_vec_env(cfg), n_actions, vector_steps, cfg.seed)
 
 
 def _learner_ceiling(cfg, repeats: int) -> tuple[float, float, float | None]:
