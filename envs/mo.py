@@ -9,6 +9,7 @@ declares them, else `obj0..objN` in the env's own order, so a name always means 
 
 from __future__ import annotations
 
+import importlib
 import warnings
 from collections.abc import Sequence
 
@@ -84,10 +85,15 @@ class MainObjectiveFirst(gym.Wrapper):
 
 
 def make(env: str, main: str = "0", max_episode_steps: int = 0, **kwargs) -> gym.Env:
-    """Build `mo:<id>` (importing mo_gymnasium registers its ids) with the main objective first."""
+    """Build `mo:<id>` (importing mo_gymnasium registers its ids) with the main objective first. An id of
+    the form `module:id` imports `module` first, which registers `id` (Gymnasium's own convention for envs
+    of one's own package; `gym.spec` alone does not follow it)."""
     import mo_gymnasium  # noqa: F401  (ImportError: the optional extra is missing; the caller says so)
 
-    spec = gym.spec(gym_id(env))
+    module, _, name = gym_id(env).rpartition(":")
+    if module:
+        importlib.import_module(module)  # ModuleNotFoundError: the caller names the module that is missing
+    spec = gym.spec(name)
     limit = max_episode_steps or (None if spec.max_episode_steps else DEFAULT_MAX_EPISODE_STEPS)
     options = {"max_episode_steps": limit} if limit else {}
     with warnings.catch_warnings():  # several MO-Gymnasium envs build float32 Boxes from float64 bounds

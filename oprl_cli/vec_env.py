@@ -13,6 +13,7 @@ import os
 import pickle
 import signal
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, NamedTuple, NoReturn
 
 import gymnasium as gym
@@ -200,6 +201,34 @@ def _worker(remote, parent_remote, cfg, indices: list[int], cpu: int | None) -> 
         remote.close()
 
 
+# How long a worker whose engine ended has to report it (`_worker` does within milliseconds) before the
+# trainer takes it for hung on that engine (`ProcVecEnv._recv`).
+ENGINE_GRACE_S = 10.0
+
+
+def _children(pid: int) -> list[int]:
+    """The pids of the live child processes of `pid` (of any of its threads), from /proc; [] off Linux."""
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return []
+    found: list[int] = []
+    for task in tasks:
+        try:
+            found += [int(child) for child in Path(f"/proc/{pid}/task/{task}/children").read_text().split()]
+        except OSError:  # the thread ended, or a kernel without the children files
+            pass
+    return found
+
+
+def _pidfd(pid: int) -> int | None:
+    """A descriptor that becomes readable when process `pid` ends (Linux >= 5.3), or None where there is none."""
+    try:
+        return os.pidfd_open(pid)
+    except (AttributeError, OSError):  # not Linux, an old kernel, or the process is already gone
+        return None
+
+
 class ProcVecEnv:
     """`n` envs split over `workers` processes, worker w pinned to core w (mod the usable cores) unless
     OPRL_PIN_ENV_WORKERS=0 (set by sweeps that run several children on one machine: they would all pin
@@ -217,6 +246,8 @@ class ProcVecEnv:
         self.num_envs = n_envs
         self.bounds = np.cumsum([0] + [len(s) for s in splits])
         self.remotes, self.procs = [], []
+        # worker w's engines, pidfd -> pid, watched from its first reply on (None until then): `_recv`
+        self.engines: list[dict[int, int] | None] = [None] * workers
         for w, indices in enumerate(splits):
             remote, child = ctx.Pipe()
             proc = ctx.Process(
@@ -241,9 +272,25 @@ class ProcVecEnv:
 
     def _recv(self, w: int) -> Any:
         """Worker w's reply; never a wait on the pipe alone: its sentinel fires when it exits (its engines
-        hold neither, `_no_fd_for_engines`), and a dead worker raises `EnvWorkerDied` (issue 38)."""
-        remote = self.remotes[w]
-        ready = mp.connection.wait([remote, self.procs[w].sentinel])
+        hold neither, `_no_fd_for_engines`), and a dead worker raises `EnvWorkerDied` (issue 38).
+
+        Its engines are watched too. A worker whose engine died reports it (`_worker`), but not always: a
+        ViZDoom engine killed while it holds the lock of its message queue (a process-shared mutex that no
+        one can take again) leaves the worker blocked in the engine call for good. So once an engine has ended
+        (its pidfd stays readable), a reply that does not come within ENGINE_GRACE_S means the worker is
+        hung: it is killed and the run ends."""
+        remote, sentinel = self.remotes[w], self.procs[w].sentinel
+        engines = self.engines[w] or {}
+        ready = mp.connection.wait([remote, sentinel, *engines])
+        ended = [engines[fd] for fd in ready if fd in engines]
+        if ended and remote not in ready and sentinel not in ready:
+            ready = mp.connection.wait([remote, sentinel], timeout=ENGINE_GRACE_S)
+            if not ready:
+                self._reap(w)
+                raise EnvWorkerDied(
+                    f"env worker {w} (pid {self.procs[w].pid}): its engine process {ended[0]} ended and the "
+                    f"worker gave no reply in {ENGINE_GRACE_S:g} s (killed)"
+                )
         if remote in ready:  # a reply sent just before the worker exited is still read
             try:
                 reply = remote.recv()
@@ -252,6 +299,9 @@ class ProcVecEnv:
             if isinstance(reply, _Failure):
                 self._reap(w)
                 raise EnvWorkerDied(f"env worker {w} (pid {self.procs[w].pid}): {reply.message}")
+            if self.engines[w] is None:  # its envs, engines and all, are made before its first reply
+                pidfds = {pid: _pidfd(pid) for pid in _children(self.procs[w].pid)}
+                self.engines[w] = {fd: pid for pid, fd in pidfds.items() if fd is not None}
             return reply
         self._died(w)
 
@@ -331,6 +381,10 @@ class ProcVecEnv:
             self._reap(w)
         for remote in self.remotes:
             remote.close()
+        for engines in self.engines:
+            for fd in engines or {}:
+                os.close(fd)
+        self.engines = [None] * len(self.engines)
 
 
 def make_vec_env(cfg) -> SyncVecEnv | ProcVecEnv:

@@ -9,6 +9,7 @@ import pytest
 import torch
 from conftest import EXPERIMENTS, tiny
 
+from oprl_cli import vec_env
 from oprl_cli.experiments import resolve
 from oprl_cli.learners.a2c import n_step_returns
 from oprl_cli.registry import make_env
@@ -123,3 +124,22 @@ def test_a_dead_or_failing_env_worker_raises_env_worker_died_and_its_group_is_re
         venv.step(np.full(4, 99))  # an action the game does not have
     venv.close()
     assert not venv.procs[0].is_alive()
+
+
+def test_a_worker_hung_on_its_dead_engine_is_killed_and_raises_env_worker_died(monkeypatch):
+    """An engine that ends while its worker gives no reply: the worker is taken for hung, killed with its
+    group, and the step raises (planted: a step that blocks once its engine is gone)."""
+    monkeypatch.setattr(vec_env, "ENGINE_GRACE_S", 0.5)  # read by the trainer's side, this process
+    cfg = resolve("mo:planted_envs:HangsOnDeadEngine-v0", "quick", {"learner": "a2c", "n_envs": 2, "env_workers": 1})
+    venv = ProcVecEnv(cfg, cfg.n_envs, 1)
+    venv.reset(seed=0)
+    venv.step(np.zeros(2, np.int64))  # a step with its engines alive
+    (worker,) = venv.procs
+    engines = sorted(vec_env._children(worker.pid))
+    assert len(engines) == 2  # one an env
+    os.kill(engines[0], signal.SIGKILL)
+    message = rf"^env worker 0 \(pid {worker.pid}\): its engine process {engines[0]} ended and the worker gave no "
+    with pytest.raises(EnvWorkerDied, match=message + r"reply in 0.5 s \(killed\)$"):
+        venv.step(np.zeros(2, np.int64))
+    venv.close()
+    assert not worker.is_alive() and worker.exitcode == -signal.SIGKILL

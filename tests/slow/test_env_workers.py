@@ -1,21 +1,30 @@
 """A Doom run that loses an env worker ends cleanly (issue 38), with real processes, real ViZDoom engines and a
 real store: SIGTERM to the run's whole process group (as `timeout`, systemd or SLURM send it), kill -9 of one env
 worker, kill -9 of one engine. Each run ends (a subprocess timeout bounds the wait), KILLED or FAILED in the
-store, nothing of it left running, and `--resume` finishes it.
+store, nothing of it left running, and `--resume` finishes it. And, in this process, 40 kills of an engine at a
+random moment of its stepping: each ends the step, whether the worker reports it or hangs on the dead engine.
 
 A run's processes are found by a marker in their environment, which its workers and their engines inherit:
 other tests of the tier run ViZDoom engines of their own at the same time."""
 
+import functools
 import os
+import random
 import signal
+import threading
 import uuid
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import EXPERIMENTS, all_runs, oprl, store_uri
 from test_faults import checkpoints_of, spawn, wait_for
 
+from oprl_cli import vec_env
+from oprl_cli.experiments import resolve
+from oprl_cli.stops import EnvWorkerDied
 from oprl_cli.tracking import PROCESS_DIED
+from oprl_cli.vec_env import ProcVecEnv
 
 MARK = "OPRL_TEST_RUN"
 
@@ -50,6 +59,13 @@ def engines(procs: dict[int, str]) -> list[int]:
 
 def workers(procs: dict[int, str]) -> list[int]:
     return [pid for pid, cmd in procs.items() if "spawn_main" in cmd]
+
+
+def gone(mark: str) -> bool:
+    """No worker or engine carrying `mark` is left (a resource tracker may be: the first worker started this
+    test process's, which carries that worker's mark)."""
+    procs = processes_of(mark)
+    return not workers(procs) and not engines(procs)
 
 
 def started(tmp_path):
@@ -104,3 +120,32 @@ def test_kill_9_of_a_worker_or_an_engine_fails_the_run_resumably_and_leaves_no_e
     _, (run,) = all_runs(store, "oprl-doom")
     assert run.info.status == "FAILED" and run.data.tags[PROCESS_DIED] == "true", run.data.tags
     resumes(store, run_id)
+
+
+def test_every_kill_of_a_stepping_engine_ends_the_step_with_env_worker_died(capsys, monkeypatch):
+    """A ViZDoom engine SIGKILLed at a random moment of stepping, 40 times: each time the step raises
+    EnvWorkerDied and nothing of the worker is left. Most kills the worker reports (the engine call
+    raised); a few leave it blocked for good on the dead engine's message-queue lock, and the trainer
+    kills it after ENGINE_GRACE_S (docs/decisions.md, ViZDoom). The split is printed (-s)."""
+    cfg = resolve("doom", "quick", {"n_envs": 2, "env_workers": 1}, EXPERIMENTS)
+    rng = random.Random(0)
+    split = {"reported": 0, "hung": 0}
+    for trial in range(40):
+        mark = uuid.uuid4().hex
+        monkeypatch.setenv(MARK, mark)  # this process's /proc environ keeps its start's: only the worker's has it
+        venv = ProcVecEnv(cfg, 2, 1)
+        venv.reset(seed=trial)
+        (worker,) = venv.procs
+        engine = vec_env._children(worker.pid)[0]
+        killer = threading.Timer(rng.uniform(0.05, 0.5), os.kill, (engine, signal.SIGKILL))
+        killer.start()
+        with pytest.raises(EnvWorkerDied, match=rf"^env worker 0 \(pid {worker.pid}\)") as died:
+            while True:
+                venv.step(np.zeros(2, np.int64))
+        killer.join()
+        venv.close()
+        split["hung" if "gave no reply" in str(died.value) else "reported"] += 1
+        assert not worker.is_alive()
+        wait_for(functools.partial(gone, mark), timeout=30, what="the worker and its engines to be gone")
+    with capsys.disabled():
+        print(f"\n40 engine kills: {split['reported']} reported by the worker, {split['hung']} hung and killed")
