@@ -300,7 +300,7 @@ class ProcVecEnv:
                 self._reap(w)
                 raise EnvWorkerDied(f"env worker {w} (pid {self.procs[w].pid}): {reply.message}")
             if self.engines[w] is None:  # its envs, engines and all, are made before its first reply
-                pidfds = {pid: _pidfd(pid) for pid in _children(self.procs[w].pid)}
+                pidfds = {pid: _pidfd(pid) for pid in _children(self.procs[w].pid or 0)}
                 self.engines[w] = {fd: pid for pid, fd in pidfds.items() if fd is not None}
             return reply
         self._died(w)
