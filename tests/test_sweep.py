@@ -224,13 +224,13 @@ def test_a_worker_loads_all_the_code_a_child_can_need_up_front_and_no_front_end(
     assert result.stdout.split() == ["True", "False", "True"]
 
 
-def test_the_papers_doom_grid_expands_to_14_settings_and_2_of_issue_35_times_3_seeds():
+def test_the_papers_doom_grid_expands_to_14_settings_and_3_controls_times_3_seeds():
     children = expand("doom", "quick", experiments=EXPERIMENTS)
-    assert len(children) == 48
+    assert len(children) == 51
     settings = {c.setting for _, c in children}
     assert {"gamma0.9", "gamma0.95", "gamma0.99", "w0.6-0.2-0.2", "w0.4-0.2-0.4", "M500-K150"} <= settings
-    # not in the paper: the late-start control and the L-BFGS fit (issue 35)
-    assert {"gamma0.95-start60000", "M500-K150-lbfgs"} <= settings and len(settings) == 16
+    # not in the paper: the late-start control and the L-BFGS fit (issue 35), the reward-scale control
+    assert {"gamma0.95-start60000", "M500-K150-lbfgs", "w3-1-1"} <= settings and len(settings) == 17
     assert {f"eq11-delta{d}" for d in (5, 8, 10, 12, 20)} <= settings
     assert {f"eq12-M{m}-delta10" for m in (1, 3, 5)} <= settings
     assert all(c.learner == "a2c" and c.env_workers == 2 for _, c in children)
