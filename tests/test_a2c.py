@@ -2,6 +2,7 @@
 pinned env workers; learnability is in tests/slow/test_learnability.py."""
 
 import os
+import select
 import signal
 
 import numpy as np
@@ -137,7 +138,10 @@ def test_a_worker_hung_on_its_dead_engine_is_killed_and_raises_env_worker_died(m
     (worker,) = venv.procs
     engines = sorted(vec_env._children(worker.pid))
     assert len(engines) == 2  # one an env
+    ended = os.pidfd_open(engines[0])
     os.kill(engines[0], signal.SIGKILL)
+    assert select.select([ended], [], [], 30)[0]  # it has ended: a step sent before may still succeed
+    os.close(ended)
     message = rf"^env worker 0 \(pid {worker.pid}\): its engine process {engines[0]} ended and the worker gave no "
     with pytest.raises(EnvWorkerDied, match=message + r"reply in 0.5 s \(killed\)$"):
         venv.step(np.zeros(2, np.int64))
