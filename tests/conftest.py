@@ -112,6 +112,74 @@ def all_runs(store, env="oprl-delivery"):
     return client, ([] if exp is None else client.search_runs([exp.experiment_id]))
 
 
+def children_of(tmp_path, grids, seeds=(0, 1), extra_grids=None):
+    """The sweep children of `grids` on the tiny game (tiny_experiments in tmp_path), as run_sweep takes them."""
+    from oprl_cli.experiments import expand
+    from oprl_cli.sweep import Child
+
+    path = tiny_experiments(tmp_path / "experiments.toml", seeds=seeds, extra_grids=extra_grids)
+    return [Child(g, c) for g, c in expand("delivery", "tiny", only=grids, experiments=path)]
+
+
+def child_runs(store):
+    """A client of `store` and its delivery child runs (those with a config hash), by run name."""
+    client, runs = all_runs(store)
+    return client, {r.info.run_name: r for r in runs if "config_hash" in r.data.tags}
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    """The paper's grids on the tiny game, one seed, swept through the CLI into a fresh store."""
+    tmp = tmp_path_factory.mktemp("swept")
+    path = tiny_experiments(tmp / "experiments.toml", seeds=(0,), steps=400)
+    store = store_uri(tmp / "mlruns")
+    args = [
+        "compare",
+        "baselines",
+        "--budget",
+        "tiny",
+        "--workers",
+        "2",
+        "--tracking-uri",
+        store,
+        "--experiments",
+        str(path),
+    ]
+    result = oprl(*args)
+    assert result.returncode == 0, result.output
+    return tmp, path, store
+
+
+# MO-Gymnasium envs at a tiny budget (an experiments.toml of budgets only: the grids are the default ones).
+DST, RG = "mo:deep-sea-treasure-v0", "mo:resource-gathering-v0"
+MO_TINY = """
+["mo:deep-sea-treasure-v0".budgets.tiny]
+total_steps = 2_000
+log_interval = 500
+"dqn.learning_starts" = 200
+"scheme.oprl.capacity" = 12
+"scheme.oprl.retain" = 6
+"scheme.oprl.weight_updates" = 10
+
+["mo:resource-gathering-v0".budgets.tiny]
+total_steps = 2_000
+log_interval = 500
+eval_episodes = 3
+"dqn.learning_starts" = 200
+"scheme.oprl.capacity" = 12
+"scheme.oprl.retain" = 6
+"scheme.oprl.weight_updates" = 10
+"""
+
+
+@pytest.fixture
+def mo_experiments(tmp_path):
+    """The tiny budgets of the MO-Gymnasium envs (MO_TINY), written to tmp_path."""
+    path = tmp_path / "experiments.toml"
+    path.write_text(MO_TINY)
+    return path
+
+
 # --- MLflow stores -------------------------------------------------------------------------------------------
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import statistics
 import subprocess
 import sys
 
@@ -40,12 +41,16 @@ def _faults(mode: str) -> dict[str, int]:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_freed_tensors_come_back_from_the_heap_without_page_faults():
-    default, fixed = _faults("default"), _faults("fixed")
-    assert fixed["fixed"], "keep_freed_memory() did not take on this glibc"
-    # default: each update's activations and gradients come back as fresh pages (~100 faults an update
-    # measured here, 50 updates); fixed: the heap's pages again (a few faults an update). How many pages
-    # a fault brings depends on glibc and the kernel: the two processes are compared with each other.
-    assert fixed["faults"] * 5 < default["faults"], (default, fixed)
+    # glibc's default moves its mmap and trim thresholds as the process frees memory, so how many pages a
+    # default process faults depends on its history: 6,000-21,000 over the 50 updates in most processes
+    # measured here, ~700 in about one in sixteen. The medians of three processes of each kind are compared.
+    runs = {mode: [_faults(mode) for _ in range(3)] for mode in ("default", "fixed")}
+    assert all(r["fixed"] for r in runs["fixed"]), "keep_freed_memory() did not take on this glibc"
+    default, fixed = (statistics.median(r["faults"] for r in runs[mode]) for mode in ("default", "fixed"))
+    # default: each update's activations and gradients come back as fresh pages (~100-400 faults an
+    # update, 50 updates); fixed: the heap's pages again (a few faults an update). How many pages a fault
+    # brings depends on glibc and the kernel: the two kinds of process are compared with each other.
+    assert fixed * 5 < default, runs
 
 
 def test_a_population_process_fixes_the_allocator():

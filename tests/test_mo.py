@@ -6,39 +6,12 @@ import mlflow
 import numpy as np
 import pytest
 import torch
-from conftest import flat, one_line_error, oprl, oprl_process
+from conftest import DST, RG, one_line_error, oprl, oprl_process
 from gymnasium import spaces
 
 from oprl_cli.config import ConfigError
 from oprl_cli.experiments import expand, resolve
 from oprl_cli.learners.networks import BoxScaler, DictEncoder, ImageEncoder, obs_encoder
-
-DST, RG = "mo:deep-sea-treasure-v0", "mo:resource-gathering-v0"
-TINY = """
-["mo:deep-sea-treasure-v0".budgets.tiny]
-total_steps = 2_000
-log_interval = 500
-"dqn.learning_starts" = 200
-"scheme.oprl.capacity" = 12
-"scheme.oprl.retain" = 6
-"scheme.oprl.weight_updates" = 10
-
-["mo:resource-gathering-v0".budgets.tiny]
-total_steps = 2_000
-log_interval = 500
-eval_episodes = 3
-"dqn.learning_starts" = 200
-"scheme.oprl.capacity" = 12
-"scheme.oprl.retain" = 6
-"scheme.oprl.weight_updates" = 10
-"""
-
-
-@pytest.fixture
-def experiments(tmp_path):
-    path = tmp_path / "experiments.toml"
-    path.write_text(TINY)
-    return path
 
 
 def test_default_grid_of_an_env_without_a_table():
@@ -53,44 +26,11 @@ def test_default_grid_of_an_env_without_a_table():
     assert rg[0][1].scheme.weights == pytest.approx((1 / 3,) * 3, abs=1e-5) and rg[0][1].mo.main == "1"
 
 
-def test_deep_sea_treasure_compare_and_table(store, tmp_path, experiments):
-    """Every grid trains (treasure main, time penalty auxiliary), lands in MLflow, and tables with CIs."""
-    result = oprl(
-        "compare", "baselines", "--env", DST, "--budget", "tiny", "--seeds", "1",
-        "--experiments", str(experiments), "--tracking-uri", store
-    )  # fmt: skip
-    assert result.returncode == 0, result.output
-    assert "5 finished" in flat(result.stdout)
-    mlflow.set_tracking_uri(store)
-    runs = mlflow.search_runs(experiment_names=[f"oprl-{DST}"], filter_string="tags.scheme != ''")
-    assert sorted(runs["tags.scheme"]) == ["fixed", "main", "main", "main", "oprl"]
-    assert (runs["status"] == "FINISHED").all()
-    for column in ("metrics.eval/obj0", "metrics.eval/obj1", "metrics.rollout/obj0", "params.mo.main"):
-        assert runs[column].notna().all(), column
-    # the time penalty is -1 per step, so its greedy return is minus the episode length
-    assert np.allclose(runs["metrics.eval/obj1"], -runs["metrics.eval/ep_len"])
-    oprl_run = runs[runs["tags.scheme"] == "oprl"].iloc[0]
-    assert oprl_run["metrics.balancer/iteration"] >= 1  # at least one WeightUpdate phase ran
-
-    out = tmp_path / "results"
-    table = oprl(
-        "table", "--env", DST, "--budget", "tiny", "--out", str(out),
-        "--experiments", str(experiments), "--tracking-uri", store,
-    )  # fmt: skip
-    assert table.returncode == 0, table.output
-    folder = out / "mo-deep-sea-treasure-v0"
-    baselines = (folder / "baselines.md").read_text()
-    assert "obj0 (main)" in baselines and "obj1" in baselines and "1/1" in baselines
-    assert "w_obj0 (rewarded steps)" in (folder / "weights.md").read_text()
-    assert (folder / "curves.png").stat().st_size > 0
-    assert f"oprl table --env {DST} --budget tiny" in (folder / "README.md").read_text()
-
-
-def test_resource_gathering_with_gold_as_main(store, tmp_path, experiments):
+def test_resource_gathering_with_gold_as_main(store, tmp_path, mo_experiments):
     """--main 1 puts gold first; the run trains, evaluates, and its table goes to its own folder."""
     result = oprl(
         "train", "--env", RG, "--main", "1", "--scheme", "oprl", "--budget", "tiny",
-        "--experiments", str(experiments), "--tracking-uri", store
+        "--experiments", str(mo_experiments), "--tracking-uri", store
     )  # fmt: skip
     assert result.returncode == 0, result.output
     mlflow.set_tracking_uri(store)
@@ -103,7 +43,7 @@ def test_resource_gathering_with_gold_as_main(store, tmp_path, experiments):
     out = tmp_path / "results"
     table = oprl(
         "table", "--env", RG, "--main", "1", "--budget", "tiny", "--out", str(out),
-        "--experiments", str(experiments), "--tracking-uri", store,
+        "--experiments", str(mo_experiments), "--tracking-uri", store,
     )  # fmt: skip
     assert table.returncode == 0, table.output
     folder = out / "mo-resource-gathering-v0-main-1"

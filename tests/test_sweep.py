@@ -6,13 +6,13 @@ import sys
 from types import SimpleNamespace
 
 import pytest
-from conftest import EXPERIMENTS, ROOT, tiny_experiments
+from conftest import EXPERIMENTS, ROOT, child_runs, children_of, tiny_experiments
 from mlflow.tracking import MlflowClient
 
 from oprl_cli.backends import LocalBackend
 from oprl_cli.config import ConfigError
 from oprl_cli.experiments import expand, resolve
-from oprl_cli.sweep import Child, run_sweep
+from oprl_cli.sweep import run_sweep
 from oprl_cli.tracking import Tracker
 
 
@@ -69,11 +69,6 @@ def test_duplicate_seeds_and_unknown_grid_are_refused(tmp_path):
         expand("delivery", "quick", only=["nope"], experiments=EXPERIMENTS)
 
 
-def children_of(tmp_path, grids, seeds=(0, 1), extra_grids=None):
-    path = tiny_experiments(tmp_path / "experiments.toml", seeds=seeds, extra_grids=extra_grids)
-    return [Child(g, c) for g, c in expand("delivery", "tiny", only=grids, experiments=path)]
-
-
 def test_sweep_is_idempotent_and_children_have_the_parent(tmp_path, store):
     children = children_of(tmp_path, ["main"])
     tracker = Tracker(store)
@@ -121,41 +116,6 @@ def test_a_rerun_ends_the_sweep_runs_whose_driver_died_on_this_host_and_only_tho
     assert client.get_run(ids["dead"]).data.tags["error"] == "its driver process ended before the sweep did"
     new = client.get_run(result.parent_run_id)
     assert new.info.status == "FINISHED" and new.data.tags["pid"] == str(os.getpid())
-
-
-def child_runs(store):
-    client = MlflowClient(store)
-    runs = client.search_runs([client.get_experiment_by_name("oprl-delivery").experiment_id])
-    return client, {r.info.run_name: r for r in runs if "config_hash" in r.data.tags}
-
-
-def test_a_population_sweep_gives_each_member_the_run_a_lone_child_has(tmp_path):
-    """main, fixed (3 of them) and oprl at seed 0: as one population in one process, and each alone."""
-    extra = {"few": {"scheme": "fixed", "sweep": {"scheme.weights": [[0.9, 0.1], [0.1, 0.9]]}}}
-    children = children_of(tmp_path, ["main", "few", "oprl"], seeds=(0,), extra_grids=extra)
-    packed, alone = (f"sqlite:///{tmp_path / name / 'mlflow.db'}" for name in ("packed", "alone"))
-    first = run_sweep("baselines", "delivery", "tiny", children, Tracker(packed), LocalBackend(1), "t", population=64)
-    run_sweep("baselines", "delivery", "tiny", children, Tracker(alone), LocalBackend(1), "t", population=1)
-    assert [r.status for r in first.results] == ["FINISHED"] * 6
-    client, together = child_runs(packed)
-    _, lone = child_runs(alone)
-    assert together.keys() == lone.keys() and len(together) == 6
-    assert len({r.data.tags["pid"] for r in together.values()}) == 1  # one population process
-    assert len({r.data.tags["pid"] for r in lone.values()}) == 1  # one worker, one child after the other
-    assert client.get_run(first.parent_run_id).data.tags["populations"] == "1"
-    for name, run in together.items():
-        other = lone[name]
-        assert run.data.params == other.data.params and run.data.tags["config_hash"] == other.data.tags["config_hash"]
-        assert run.data.metrics.keys() == other.data.metrics.keys()
-        assert run.data.metrics["train/loss"] == pytest.approx(other.data.metrics["train/loss"], rel=1e-4)
-        files = sorted(a.path for a in client.list_artifacts(run.info.run_id))
-        assert files == sorted(a.path for a in MlflowClient(alone).list_artifacts(other.info.run_id))
-        assert {"config.toml", "policy.pt", "eval_trace.csv"} <= set(files)
-    assert "weight_net.pt" in {
-        a.path for a in client.list_artifacts(together["delivery__oprl__M12-K6__s0"].info.run_id)
-    }
-    again = run_sweep("baselines", "delivery", "tiny", children, Tracker(packed), LocalBackend(1), "t", population=64)
-    assert [r.status for r in again.results] == ["SKIPPED"] * 6
 
 
 def test_children_are_packed_by_what_they_can_share_one_pack_per_worker_at_least():

@@ -1,42 +1,16 @@
 """Tables and figures from a real store filled by a tiny real sweep; the statistics are in test_stats.py."""
 
-import re
-
 import pandas as pd
 import pytest
-from conftest import flat, one_line_error, oprl, store_uri, tiny_experiments
+from conftest import flat, one_line_error, oprl, tiny_experiments
 
 from oprl_cli import paper
 from oprl_cli.collect import MISSING, Cell
-from oprl_cli.config import ConfigError
 from oprl_cli.tables import delivery_tables, write
 from oprl_cli.tracking import Tracker
 
 # module fixtures: one worker builds them
 pytestmark = pytest.mark.xdist_group("tables")
-
-
-@pytest.fixture(scope="module")
-def swept(tmp_path_factory):
-    """The paper's grids on the tiny game, one seed, swept through the CLI into a fresh store."""
-    tmp = tmp_path_factory.mktemp("swept")
-    path = tiny_experiments(tmp / "experiments.toml", seeds=(0,), steps=400)
-    store = store_uri(tmp / "mlruns")
-    args = [
-        "compare",
-        "baselines",
-        "--budget",
-        "tiny",
-        "--workers",
-        "2",
-        "--tracking-uri",
-        store,
-        "--experiments",
-        str(path),
-    ]
-    result = oprl(*args)
-    assert result.returncode == 0, result.output
-    return tmp, path, store
 
 
 def test_tables_structure_paper_columns_and_provenance(swept):
@@ -113,88 +87,6 @@ def test_the_screen_leaves_out_the_rows_without_runs_the_files_keep_them(swept, 
     assert "exact optimum" in words and "δ = 5" not in words  # the DP row rests on no run; eq. (10) has none
     assert "budget paper: 400,000 env steps per run" in words and "the paper budget is" not in words
     assert "eq. (10), δ = 5" in (tmp_path / "delivery" / "table1.md").read_text()
-
-
-def test_table_cli_writes_results_in_each_format(swept, tmp_path):
-    _, path, store = swept
-    for fmt, ext in (("markdown", "md"), ("latex", "tex")):
-        result = oprl(
-            "table", "--format", fmt, "--out", str(tmp_path), "--tracking-uri", store, "--experiments", str(path)
-        )
-        assert result.returncode == 0, result.output
-        assert (tmp_path / "delivery" / f"table1.{ext}").exists()
-    assert "Table I" in result.stdout and "Table II" in result.stdout and "wrote 4 files and 5 figures" in result.stdout
-    words = flat(result.stdout)
-    assert "budget tiny: 400 env steps per run" in words and "the paper budget is 400,000 (--budget paper)" in words
-    assert "exact optimum (DP)" in (tmp_path / "delivery" / "table1.tex").read_text()
-
-
-def test_an_ablation_sweep_shows_as_the_ablation_table_with_the_balancers_figure(swept, tmp_path):
-    _, path, store = swept
-    argv = ["compare", "ablation", "--budget", "tiny", "--only", "before-fixes", "--workers", "1"]
-    result = oprl(*argv, "--tracking-uri", store, "--experiments", str(path))
-    assert result.returncode == 0, result.output
-    assert "1 finished (0 of them resumed), 0 skipped" in " ".join(result.stdout.split())
-    # not a terminal: plain lines, the child's tenths of its budget and its end, no live display
-    name = "delivery__oprl-before-fixes__M12-K6__s0"
-    assert f"{name}: 400/400 env steps (100%)" in result.stdout, result.stdout
-    assert f"[1/1 children] {name}: FINISHED" in result.stdout and "━" not in result.stdout
-    ts = delivery_tables(Tracker(store), "tiny", tmp_path, path)
-    table = ts.tables["ablation"][1].set_index("configuration")
-    assert table.index.tolist() == [
-        "before-fixes",
-        "policy-waits",
-        "discount-ticks",
-        "tight-bounds",
-        "refit",
-        "all-but-refit",
-        "all-fixes",
-        "warm-decay",
-        "logit-bound",
-        "absolute-clause",
-        "pareto-only-clause",
-        "lbfgs",
-        "lbfgs-evals",
-        "lbfgs-restarts",
-        "the paper (Table II)",
-    ]
-    # all-fixes is the baselines' OP-RL grid: its run is the one the baseline sweep made
-    assert table["seeds"].tolist() == [1, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0, MISSING]
-    # each WeightUpdate logged its fit's gap to eq. (9)'s convex reference: a share of them in [0, 1]
-    share = table.loc["all-fixes", "fits within 2% of eq. (9)'s optimum"]
-    assert (
-        0 <= float(share) <= 1 and table.loc["the paper (Table II)", "fits within 2% of eq. (9)'s optimum"] == MISSING
-    )
-    # the paper's row, from Table II's trajectory: 11 deliveries, 5 charges, w_c 0.98, 0.94, 0.92, 0.86 at
-    # its charges with battery 5, 7, 5, 8 (the fifth, 0.78 at battery 15, is neither low nor full: all five
-    # average 0.90)
-    paper = table.loc["the paper (Table II)"]
-    assert (paper["deliveries"], paper["charges"], paper["w_c at charges, battery <= 9"]) == ("11", "5", "0.92")
-    assert paper["w_c at charges"] == "0.90"
-    assert paper["w_c at charges, full battery"] == MISSING and paper["largest logit gap"] == MISSING
-    assert (
-        table.loc["before-fixes", "largest logit gap"] != MISSING and table.loc["policy-waits", "deliveries"] == MISSING
-    )
-    assert "missing run: delivery__oprl-tight-bounds__M12-K6__s0 (ablation grid tight-bounds)" in ts.notes
-    assert (tmp_path / "balancer.png").stat().st_size > 10_000 and "before-fixes" in ts.figures["balancer.png"]
-    # both runs logged each clause's contrasts: one row of the clauses figure each, the run that the oprl
-    # and all-fixes grids share drawn once
-    assert (tmp_path / "clauses.png").stat().st_size > 10_000
-    assert (
-        "(seed 0 of oprl, before-fixes)" in ts.figures["clauses.png"] and "all-fixes" not in ts.figures["clauses.png"]
-    )
-    # --oprl: an ablation grid's runs stand for OP-RL in Tables I-II and the baselines (a chosen fit's)
-    chosen = delivery_tables(Tracker(store), "tiny", tmp_path / "chosen", path, oprl="before-fixes")
-    assert name in chosen.tables["table2"][0]
-    assert chosen.tables["baselines"][1].query("scheme == 'oprl'")["seeds"].tolist() == ["1/1"]
-    assert ts.tables["table2"][0] != chosen.tables["table2"][0]
-    for grid, needle in (
-        ("magic", "--oprl 'magic': no such ablation grid; allowed: oprl, absolute-clause, all-but-refit,"),
-        ("policy-waits", "--oprl 'policy-waits': the grid has no finished run at this budget and these seeds"),
-    ):
-        with pytest.raises(ConfigError, match=re.escape(needle)):
-            delivery_tables(Tracker(store), "tiny", tmp_path / "bad", path, oprl=grid)
-    assert not (tmp_path / "bad").exists()
 
 
 def test_an_archive_of_the_store_gives_the_same_tables_and_answers_its_reads(swept, tmp_path):
