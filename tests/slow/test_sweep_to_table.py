@@ -1,6 +1,7 @@
 """The longest CLI journeys at tiny budgets, each a sweep and then what is read from it (~45 s apiece on
-2 cores, so the slow tier; tests/test_tables.py, test_sweep.py and test_mo.py keep the same behaviour at
-lower levels in the fast tier):
+2 cores, so the slow tier). They run only here: the fast tier still sweeps and tabulates through the CLI
+(tests/test_tables.py, test_sweep.py, test_mo.py), but not the LaTeX format, the ablation table, the
+population against its lone members or deep-sea-treasure's table:
 - `oprl table` in each format on the tiny sweep of the paper's grids (`swept`, tests/conftest.py), then
   `oprl compare ablation` into the same store and its ablation table with the balancer figures;
 - a population sweep against the same children each alone;
