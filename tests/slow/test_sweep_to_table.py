@@ -12,7 +12,7 @@ import re
 import mlflow
 import numpy as np
 import pytest
-from conftest import DST, child_runs, children_of, flat, oprl
+from conftest import DST, child_runs, children_of, flat, oprl, store_uri
 from mlflow.tracking import MlflowClient
 
 from oprl_cli.backends import LocalBackend
@@ -111,7 +111,7 @@ def test_a_population_sweep_gives_each_member_the_run_a_lone_child_has(tmp_path)
     """main, fixed (3 of them) and oprl at seed 0: as one population in one process, and each alone."""
     extra = {"few": {"scheme": "fixed", "sweep": {"scheme.weights": [[0.9, 0.1], [0.1, 0.9]]}}}
     children = children_of(tmp_path, ["main", "few", "oprl"], seeds=(0,), extra_grids=extra)
-    packed, alone = (f"sqlite:///{tmp_path / name / 'mlflow.db'}" for name in ("packed", "alone"))
+    packed, alone = (store_uri(tmp_path / name) for name in ("packed", "alone"))
     first = run_sweep("baselines", "delivery", "tiny", children, Tracker(packed), LocalBackend(1), "t", population=64)
     run_sweep("baselines", "delivery", "tiny", children, Tracker(alone), LocalBackend(1), "t", population=1)
     assert [r.status for r in first.results] == ["FINISHED"] * 6
