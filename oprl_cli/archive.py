@@ -109,10 +109,12 @@ def export(tracker: Tracker, env: str, budget: str, path: Path) -> int:
 class Archive:
     """A read-only store over one exported archive, or several of one env and budget read as one (runs
     made in two stores, e.g. on two machines: `oprl table --archive A --archive B`), with the reads the
-    table builders make."""
+    table builders make. A folder stands for every `*.json.gz` archive directly in it (`--archive
+    results/doom`: a sweep exported store by store, one archive each, read without naming each one)."""
 
     def __init__(self, paths: Path | Sequence[Path]):
-        self.paths = [paths] if isinstance(paths, Path) else list(paths)
+        given = [paths] if isinstance(paths, Path) else list(paths)
+        self.paths = [file for path in given for file in archive_files(path)]
         bodies = [_read(path) for path in self.paths]
         kinds = {(body["env"], body["budget"]) for body in bodies}
         if len(kinds) > 1:
@@ -122,7 +124,9 @@ class Archive:
             raise ConfigError(f"--archive: archives of one env and budget only, got {found}")
         self.env, self.budget = kinds.pop()
         self.path = self.paths[0]
-        self.uri = "archive:" + ", ".join(map(str, self.paths))  # tables/report.py's Regenerate line splits it
+        self.uri = "archive:" + ", ".join(map(str, given))  # tables/report.py's Regenerate line splits it
+        if given != self.paths:  # a folder: the provenance names the files it held
+            self.files = ", ".join(map(str, self.paths))
         self.sources = [(body["exported from"], body["exported"]) for body in bodies]
         """(the store it was exported from, when) of each archive: the provenance of its tables."""
         if len(bodies) == 1:  # one store behind it: the tables' MLflow links point there
@@ -170,6 +174,16 @@ class Archive:
 
     def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]:
         return [(int(s), float(v)) for s, v in self.records[run_id]["histories"].get(key, [])]
+
+
+def archive_files(path: Path) -> list[Path]:
+    """The archive `path`, or the archives in the folder `path` (by name); a ConfigError for an empty folder."""
+    if not path.is_dir():
+        return [path]
+    files = sorted(path.glob("*.json.gz"), key=lambda p: p.name.removesuffix(".json.gz"))
+    if not files:
+        raise ConfigError(f"--archive {path}: a folder with no *.json.gz archive in it; give an `oprl export` file")
+    return files
 
 
 def _read(path: Path) -> dict[str, Any]:

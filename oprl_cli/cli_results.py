@@ -85,7 +85,8 @@ def table(
         list[Path] | None,
         typer.Option(
             help="Read the runs from this `oprl export` file instead of a tracking store (repeatable: the runs "
-            "of several archives of one env and budget, e.g. made on two machines)."
+            "of several archives of one env and budget, e.g. made on two machines; a folder: every *.json.gz "
+            "archive in it)."
         ),
     ] = None,
     experiments: Annotated[Path | None, typer.Option(help="Experiments file \\[default: ./experiments.toml].")] = None,

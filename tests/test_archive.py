@@ -31,6 +31,8 @@ def test_downsampling_keeps_the_ends_the_extremes_and_a_bounded_count():
 def test_bad_archives_and_sources_are_one_line_errors(tmp_path):
     corrupt = tmp_path / "runs.json.gz"
     corrupt.write_bytes(b"not gzip at all")
+    (tmp_path / "buffers").mkdir()
+    (tmp_path / "buffers" / "s0.npz").write_bytes(b"")
     wrong = tmp_path / "other.json.gz"
     with gzip.open(wrong, "wt") as f:
         f.write('{"format": 99}')
@@ -38,6 +40,7 @@ def test_bad_archives_and_sources_are_one_line_errors(tmp_path):
         (["--archive", str(tmp_path / "missing.json.gz")], "no such file"),
         (["--archive", str(corrupt)], "not a readable oprl archive"),
         (["--archive", str(wrong)], "not an oprl archive of format 1"),
+        (["--archive", str(tmp_path / "buffers")], "a folder with no *.json.gz archive in it"),
         (["--archive", str(COMMITTED[0]), "--env", "doom"], "holds runs of"),
         (["--archive", str(COMMITTED[0]), "--tracking-uri", "sqlite:///x.db"], "give one source of runs"),
     ]
@@ -111,6 +114,9 @@ def test_several_archives_of_one_env_and_budget_read_as_one(tmp_path, store):
     assert sorted(r["run_name"] for r in merged.records.values()) == ["first", "second"]
     assert len(merged.sources) == 2 and merged.uri == f"archive:{early}, {late}"
     assert merged.find_experiment(experiment_name("delivery")) is None  # two stores: no single MLflow link
+    folder = Archive(tmp_path)  # a folder: the archives in it, by name; the provenance names the files
+    assert folder.records == merged.records and folder.paths == [early, late]
+    assert folder.uri == f"archive:{tmp_path}" and folder.files == f"{early}, {late}"
     args = ["table", "--archive", str(early), "--archive", str(COMMITTED[0]), "--out", str(tmp_path / "out")]
     assert "archives of one env and budget only" in flat(one_line_error(oprl(*args)))
     assert not (tmp_path / "out").exists()

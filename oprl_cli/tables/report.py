@@ -68,6 +68,7 @@ def provenance(tracker: RunSource, col: Collected) -> dict[str, str]:
     exported = ", ".join(at for _, at in sources) if sources else None
     return {
         "tracking store": tracker.uri,
+        **({"archive files": files} if (files := getattr(tracker, "files", None)) else {}),
         **({"exported from": "; ".join(f"{store} at {at}" for store, at in sources)} if sources else {}),
         "budget": col.budget,
         "latest sweep run": sweep.info.run_id if sweep else MISSING,

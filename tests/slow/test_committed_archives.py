@@ -8,6 +8,8 @@ import shlex
 import pytest
 from conftest import ROOT, oprl
 
+from oprl_cli.archive import archive_files
+
 COMMITTED = sorted(ROOT.glob("results/**/runs*.json.gz"))
 REGENERATE = re.compile(r"^Regenerate: `oprl table ([^`]*--archive [^`]*)`", re.M)
 TABLE_SETS = sorted(p for p in ROOT.glob("results/**/README.md") if REGENERATE.search(p.read_text()))
@@ -18,7 +20,9 @@ def _args(readme):
 
 
 def _archives(args):
-    return {ROOT / a for flag, a in zip(args, args[1:], strict=False) if flag == "--archive"}
+    """The archive files a Regenerate command reads (`--archive FOLDER`: the *.json.gz archives in it)."""
+    given = [ROOT / a for flag, a in zip(args, args[1:], strict=False) if flag == "--archive"]
+    return {file for path in given for file in archive_files(path)}
 
 
 def test_every_committed_archive_is_read_by_a_committed_table_set():
