@@ -1,13 +1,12 @@
-"""The `oprl` command line: train, eval, compare, bench and the entry point (runs, table and export are
-in cli_results.py; the app, consoles and common options in cli_common.py). Each command builds a config
-and calls library code."""
+"""The `oprl` command line: train, eval, bench and the entry point (compare is in cli_sweep.py; runs,
+table, export, clauses and solve in cli_results.py; the app, consoles and common options in
+cli_common.py). Each command builds a config and calls library code."""
 
 from __future__ import annotations
 
 import contextlib
 import shlex
 import sys
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
@@ -18,6 +17,7 @@ from rich.table import Table
 
 from oprl_cli.cli_common import (
     MainObjective,
+    ProgressLines,
     TrackingUri,
     app,
     console,
@@ -25,24 +25,18 @@ from oprl_cli.cli_common import (
     fail,
     main_override,
     open_tracker,
+    parse_weights,
     print_browse,
     rich_table,
 )
 from oprl_cli.config import ConfigError, parse_set
 from oprl_cli.experiments import resolve
-from oprl_cli.names import Backend, Comparison, RuleName, SchemeName
+from oprl_cli.names import RuleName, SchemeName
 
 try:  # recent Typer vendors its own copy of click
     from typer._click.exceptions import NoArgsIsHelpError, UsageError
 except ImportError:  # pragma: no cover
     from click.exceptions import NoArgsIsHelpError, UsageError  # type: ignore[assignment]  # older Typer: click's own
-
-
-def _parse_weights(text: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(part) for part in text.split(","))
-    except ValueError:
-        raise ConfigError(f"--weights {text!r}: expected comma-separated numbers, e.g. 0.7,0.3") from None
 
 
 @app.command()
@@ -103,7 +97,7 @@ def train(
         else:
             overrides: dict[str, Any] = {"scheme.name": scheme or "main", **main_override(env, main)}
             if weights is not None:
-                overrides["scheme.weights"] = _parse_weights(weights)
+                overrides["scheme.weights"] = parse_weights(weights)
             for flag, value in (
                 ("scheme.rule", rule),
                 ("scheme.delta", delta),
@@ -155,7 +149,7 @@ def _train_progress(name: str, total: int) -> Iterator[tuple[Callable[[dict[str,
     """(progress, notify) for one run: a live bar on a terminal; otherwise (CI logs, nohup, a pipe) one
     plain line per tenth of the budget, with env steps/s and the main objective."""
     if not console.is_terminal:
-        lines = _ProgressLines(name, total)
+        lines = ProgressLines(name, total)
         yield lines.update, lambda message: console.print(message, markup=False, soft_wrap=True)
         return
     columns = (
@@ -173,32 +167,6 @@ def _train_progress(name: str, total: int) -> Iterator[tuple[Callable[[dict[str,
             bar.update(task, completed=p["env_steps"], episodes=p["episodes"], main=p["main"], main_name=p["main_name"])
 
         yield progress, lambda message: bar.console.print(message, markup=False, soft_wrap=True)
-
-
-class _ProgressLines:
-    """One line each time a run passes another `1 / parts` of its budget (a resumed run starts where it was)."""
-
-    def __init__(self, name: str, total: int, parts: int = 10):
-        self.name, self.total, self.parts = name, total, parts
-        self.start: tuple[float, int] | None = None
-        self.printed = 0
-
-    def update(self, p: dict[str, Any]) -> None:
-        steps, now = p["env_steps"], time.monotonic()
-        if self.start is None:
-            self.start, self.printed = (now, steps), steps * self.parts // self.total
-        part = steps * self.parts // self.total
-        if part <= self.printed:
-            return
-        self.printed = part
-        elapsed = now - self.start[0]
-        rate = (steps - self.start[1]) / elapsed if elapsed > 0 else float("nan")
-        console.print(
-            f"{self.name}: {steps:,}/{self.total:,} env steps ({100 * steps // self.total}%), {rate:,.0f} env steps/s, "
-            f"{p['episodes']:,} episodes, {p['main_name']} {p['main']:.2f} (last 20 episodes), {elapsed:.0f} s",
-            markup=False,
-            soft_wrap=True,
-        )
 
 
 def _summary(cfg, outcome) -> None:
@@ -264,169 +232,7 @@ def eval_(
         )
 
 
-class SweepDisplay:
-    """One live view: overall progress, and per running child its env steps and main objective. When
-    stdout is not a terminal (nohup, CI logs, a pipe; `plain`), plain lines instead: each child's tenths
-    of its budget as `oprl train` prints them, and one line per child that ends or is skipped."""
-
-    def __init__(self, total: int, plain: bool = False):
-        self.progress = Progress(
-            TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(), TextColumn("children"), TimeElapsedColumn()
-        )
-        self.task = self.progress.add_task("sweep", total=total)
-        self.running: dict[str, dict[str, Any]] = {}
-        self.total, self.done = total, 0
-        self.lines: dict[str, _ProgressLines] | None = {} if plain else None
-
-    @property
-    def plain(self) -> bool:
-        """Plain progress lines (no live display): what `oprl compare` decides from the terminal."""
-        return self.lines is not None
-
-    def on_event(self, event: dict[str, Any]) -> None:
-        name, kind = event["run"], event["kind"]
-        if kind == "start":
-            self.running[name] = {"env_steps": 0, "total_steps": event["total_steps"], "main": 0.0, "main_name": "main"}
-            if self.lines is not None:
-                self.lines[name] = _ProgressLines(name, event["total_steps"])
-        elif kind == "progress" and name in self.running:
-            self.running[name].update({k: event[k] for k in ("env_steps", "total_steps", "main", "main_name")})
-            if self.lines is not None and name in self.lines:
-                self.lines[name].update(event)
-        elif kind in ("end", "skipped"):
-            self.running.pop(name, None)
-            self.progress.advance(self.task)
-            self.done += 1
-            if self.lines is not None:
-                self.lines.pop(name, None)
-                what = event.get("status", "") if kind == "end" else "skipped (already finished or running)"
-                console.print(f"[{self.done}/{self.total} children] {name}: {what}", markup=False, soft_wrap=True)
-
-    def __rich__(self) -> Any:
-        from rich.console import Group
-
-        if not self.running:
-            return self.progress
-        table = Table(show_header=True, header_style="bold", box=None)
-        for col in ("running child", "env steps", "main objective (last 20 episodes)"):
-            table.add_column(col)
-        for name, r in sorted(self.running.items()):
-            table.add_row(name, f"{r['env_steps']:,} / {r['total_steps']:,}", f"{r['main_name']} {r['main']:.2f}")
-        return Group(self.progress, table)
-
-
-@app.command()
-def compare(
-    what: Annotated[
-        Comparison,
-        typer.Argument(help="What to compare: baselines (the paper's grids) or ablation (OP-RL's fixes, issue 16)."),
-    ],
-    env: Annotated[str, typer.Option(help="Environment: delivery, doom, or mo:<gymnasium id>.")] = "delivery",
-    main: MainObjective = None,
-    seeds: Annotated[
-        int | None, typer.Option(help="Use seeds 0..N-1 \\[default: the env's seeds in experiments.toml].")
-    ] = None,
-    seed: Annotated[
-        list[int] | None,
-        typer.Option(
-            help="Run only this seed (repeatable; instead of --seeds), e.g. a third seed whose first two live in "
-            "another store or an archive."
-        ),
-    ] = None,
-    budget: Annotated[
-        str,
-        typer.Option(help="Budget from experiments.toml (shipped: quick, medium, paper; delivery also first-look)."),
-    ] = "quick",
-    only: Annotated[
-        list[str] | None, typer.Option(help="Run only this grid, or GRID:SETTING for one of its settings (repeatable).")
-    ] = None,
-    workers: Annotated[
-        int | None, typer.Option(help="local backend: parallel child runs \\[default: usable cores].")
-    ] = None,
-    backend: Annotated[Backend, typer.Option(help="Where children run: local (process pool) or ray.")] = "local",
-    ray_address: Annotated[
-        str | None,
-        typer.Option(
-            envvar="RAY_ADDRESS", help="ray: HOST:PORT of a running cluster's head \\[default: start a local runtime]."
-        ),
-    ] = None,
-    cpus_per_child: Annotated[float, typer.Option(help="ray: CPUs reserved for each child run.")] = 1.0,
-    population: Annotated[
-        int,
-        typer.Option(
-            help="Most children trained together in one process as a population (DQN on vector observations; "
-            "A2C/Doom children always run alone); 1 = every child alone.",
-            show_default=True,
-        ),
-    ] = 64,
-    tracking_uri: TrackingUri = None,
-    experiments: Annotated[Path | None, typer.Option(help="Experiments file \\[default: ./experiments.toml].")] = None,
-) -> None:
-    """Run the paper's baseline grid (or OP-RL's ablation) as one tracked sweep of child runs, in parallel.
-
-    Examples: oprl compare baselines --env delivery --budget paper --workers 2 ·
-    oprl compare ablation --budget medium --only before-fixes --only all-fixes
-    """
-    from rich.live import Live
-
-    from oprl_cli.backends import LocalBackend, RayBackend
-    from oprl_cli.experiments import expand
-    from oprl_cli.sweep import Child, run_sweep
-
-    if workers is not None and workers < 1:
-        raise fail(f"--workers {workers}: must be >= 1")
-    if population < 1:
-        raise fail(f"--population {population}: must be >= 1")
-    if backend == "ray" and workers is not None:
-        raise fail("--workers is for the local backend; with --backend ray set --cpus-per-child")
-    try:
-        overrides = main_override(env, main)
-        children = [
-            Child(grid, cfg) for grid, cfg in expand(env, budget, seeds, only, experiments, overrides, what, seed)
-        ]
-        tracker = open_tracker(tracking_uri)
-        runner = RayBackend(ray_address, cpus_per_child, tracker.uri) if backend == "ray" else LocalBackend(workers)
-    except ConfigError as exc:
-        raise fail(str(exc)) from None
-    display = SweepDisplay(len(children), plain=not console.is_terminal)
-    command = shlex.join(["oprl", *sys.argv[1:]])
-    where = f"Ray ({runner.info['ray_address']}, {runner.info['ray_nodes']} node(s))" if backend == "ray" else "local"
-    console.print(
-        f"{len(children)} child runs of {env} ({budget} budget) on {runner.workers} worker(s), {where}", markup=False
-    )
-    import signal
-
-    def terminate(signum, frame):  # `kill DRIVER_PID` stops the sweep like Ctrl-C does
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, terminate)
-    # Ctrl-C / `kill -INT` stop the sweep even when started where SIGINT is ignored (a background job)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        live = None if display.plain else Live(display, console=console, refresh_per_second=4, transient=False)
-        with live or contextlib.nullcontext():
-            result = run_sweep(what, env, budget, children, tracker, runner, command, display.on_event, population)
-    except KeyboardInterrupt:
-        raise fail(
-            "interrupted: running children saved a checkpoint and are KILLED, the sweep run too; "
-            f"rerun the same command to resume them: {command}",
-            130,
-        ) from None
-    finally:
-        runner.close()
-    counts = {s: sum(r.status == s for r in result.results) for s in ("FINISHED", "SKIPPED", "FAILED", "KILLED")}
-    resumed = sum(r.status == "FINISHED" and r.resumed for r in result.results)
-    console.print(
-        f"sweep run {result.parent_run_id}: {counts['FINISHED']} finished ({resumed} of them resumed), "
-        f"{counts['SKIPPED']} skipped (already finished or running), {counts['FAILED']} failed, "
-        f"{counts['KILLED']} killed in {result.wall_seconds:.0f} s",
-        markup=False,
-    )
-    for r in result.failed:
-        err.print(f"failed: {r.run_name}: {r.error}", markup=False, highlight=False, soft_wrap=True)
-    print_browse(tracker, [env])
-    if result.failed or counts["KILLED"]:
-        raise typer.Exit(1)
+from oprl_cli import cli_sweep  # noqa: E402, F401  (registers compare on `app`, listed after eval)
 
 
 @app.command()

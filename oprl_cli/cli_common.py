@@ -1,13 +1,14 @@
 """What every `oprl` command shares: the Typer app, the consoles, the common options, one-line errors.
 
-cli.py (train, eval, compare, bench, the entry point) and cli_results.py (runs, table, export) add their
-commands to `app`; both import this module, neither imports the other's commands except cli.py, which
-imports cli_results so that its commands are registered."""
+cli.py (train, eval, bench, the entry point), cli_sweep.py (compare) and cli_results.py (runs, table, export,
+clauses, solve) add their commands to `app`; each imports this module, none imports another's commands
+except cli.py, which imports cli_sweep and cli_results so that their commands are registered."""
 
 from __future__ import annotations
 
 import os
 import sys
+import time
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
@@ -66,11 +67,37 @@ def main_override(env: str | None, main: str | None) -> dict[str, Any]:
     return {"mo.main": main}
 
 
-def _parse_weights(text: str) -> tuple[float, ...]:
+def parse_weights(text: str) -> tuple[float, ...]:
     try:
         return tuple(float(part) for part in text.split(","))
     except ValueError:
         raise ConfigError(f"--weights {text!r}: expected comma-separated numbers, e.g. 0.7,0.3") from None
+
+
+class ProgressLines:
+    """One line each time a run passes another `1 / parts` of its budget (a resumed run starts where it was)."""
+
+    def __init__(self, name: str, total: int, parts: int = 10):
+        self.name, self.total, self.parts = name, total, parts
+        self.start: tuple[float, int] | None = None
+        self.printed = 0
+
+    def update(self, p: dict[str, Any]) -> None:
+        steps, now = p["env_steps"], time.monotonic()
+        if self.start is None:
+            self.start, self.printed = (now, steps), steps * self.parts // self.total
+        part = steps * self.parts // self.total
+        if part <= self.printed:
+            return
+        self.printed = part
+        elapsed = now - self.start[0]
+        rate = (steps - self.start[1]) / elapsed if elapsed > 0 else float("nan")
+        console.print(
+            f"{self.name}: {steps:,}/{self.total:,} env steps ({100 * steps // self.total}%), {rate:,.0f} env steps/s, "
+            f"{p['episodes']:,} episodes, {p['main_name']} {p['main']:.2f} (last 20 episodes), {elapsed:.0f} s",
+            markup=False,
+            soft_wrap=True,
+        )
 
 
 def open_tracker(uri: str | None) -> Tracker:

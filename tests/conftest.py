@@ -129,7 +129,8 @@ def child_runs(store):
 
 @pytest.fixture(scope="module")
 def swept(tmp_path_factory):
-    """The paper's grids on the tiny game, one seed, swept through the CLI into a fresh store."""
+    """The paper's grids on the tiny game, one seed, swept through the CLI into a fresh store, exporting
+    its archive as children finish (tmp/runs-tiny.json.gz; what it printed in tmp/compare.log)."""
     tmp = tmp_path_factory.mktemp("swept")
     path = tiny_experiments(tmp / "experiments.toml", seeds=(0,), steps=400)
     store = store_uri(tmp / "mlruns")
@@ -144,9 +145,12 @@ def swept(tmp_path_factory):
         store,
         "--experiments",
         str(path),
+        "--export",
+        str(tmp / "runs-tiny.json.gz"),
     ]
     result = oprl(*args)
     assert result.returncode == 0, result.output
+    (tmp / "compare.log").write_text(result.output)
     return tmp, path, store
 
 

@@ -167,6 +167,7 @@ def test_bad_input_exits_2_with_one_line_and_creates_no_run(tmp_path, fresh_stor
             "--only 'main:gamma0.5': grid 'main' has no setting 'gamma0.5'; allowed: gamma0.9, gamma0.95, gamma0.99",
         ),
         (["compare", "baselines", "--seeds", "0"], "--seeds 0: must be >= 1"),
+        (["compare", "baselines", "--export", "runs.json"], "--export runs.json: an archive's name ends in .json.gz"),
         (["table", "--env", "mars"], "unknown env 'mars' for tables"),
         (["table", "--format", "docx"], "'docx' is not one of 'markdown', 'csv', 'latex'"),
         (["table", "--env", "doom", "--oprl", "oprl-lbfgs"], "--oprl 'oprl-lbfgs': for --env delivery only"),
