@@ -20,7 +20,7 @@ import datetime as dt
 import gzip
 import io
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -104,6 +104,36 @@ def export(tracker: Tracker, env: str, budget: str, path: Path) -> int:
         f.write(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
     tmp.replace(path)  # never a half-written archive under the final name
     return len(runs)
+
+
+class LiveExport:
+    """The archive at `path` of a store's FINISHED runs of `env` and `budget`, kept current while a sweep
+    runs (`oprl compare --export`). A child's end marks it stale; the next event of the sweep (another
+    child's start or progress) or `flush` rewrites it, so the members of a population, which end
+    together, cost one export, not one each. `report` gets one line per export or failed export: a
+    failure does not stop the sweep, whose runs are safe in the store."""
+
+    def __init__(self, tracker: Tracker, env: str, budget: str, path: Path, report: Callable[[str], None]):
+        self.tracker, self.env, self.budget, self.path, self.report = tracker, env, budget, path, report
+        self.stale = False
+
+    def on_event(self, event: dict[str, Any]) -> None:
+        if event["kind"] == "end":
+            self.stale = self.stale or event.get("status") == "FINISHED"
+        elif self.stale:
+            self.flush()
+
+    def flush(self) -> None:
+        """Rewrite the archive now (atomically, `export`)."""
+        from oprl_cli.tracking import TRACKING_ERRORS
+
+        self.stale = False
+        try:
+            count = export(self.tracker, self.env, self.budget, self.path)
+        except (ConfigError, OSError, *TRACKING_ERRORS) as exc:
+            self.report(f"--export {self.path}: not written ({exc}); `oprl export` it later")
+        else:
+            self.report(f"exported {count} runs of {self.env} ({self.budget} budget) to {self.path}")
 
 
 class Archive:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import shlex
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -133,7 +132,7 @@ def compare(
         typer.Option(
             "--export",
             help="Rewrite this archive (FILE.json.gz, as `oprl export` writes it) of the store's FINISHED runs of "
-            "this env and budget each time a child finishes: commit it as the sweep goes.",
+            "this env and budget as children finish: commit it as the sweep goes.",
         ),
     ] = None,
 ) -> None:
@@ -144,6 +143,7 @@ def compare(
     """
     from rich.live import Live
 
+    from oprl_cli.archive import LiveExport
     from oprl_cli.backends import LocalBackend, RayBackend
     from oprl_cli.experiments import expand
     from oprl_cli.sweep import Child, run_sweep
@@ -171,6 +171,13 @@ def compare(
     console.print(
         f"{len(children)} child runs of {env} ({budget} budget) on {runner.workers} worker(s), {where}", markup=False
     )
+    live_export = None if export is None else LiveExport(tracker, env, budget, export, _say)
+
+    def on_event(event: dict[str, Any]) -> None:
+        display.on_event(event)
+        if live_export is not None:
+            live_export.on_event(event)
+
     import signal
 
     def terminate(signum, frame):  # `kill DRIVER_PID` stops the sweep like Ctrl-C does
@@ -182,11 +189,10 @@ def compare(
     try:
         live = None if display.plain else Live(display, console=console, refresh_per_second=4, transient=False)
         with live or contextlib.nullcontext():
-            on_event = (
-                display.on_event if export is None else _exporting(display.on_event, tracker, env, budget, export)
-            )
             result = run_sweep(what, env, budget, children, tracker, runner, command, on_event, population)
     except KeyboardInterrupt:
+        if live_export is not None and live_export.stale:
+            live_export.flush()
         raise fail(
             "interrupted: running children saved a checkpoint and are KILLED, the sweep run too; "
             f"rerun the same command to resume them: {command}",
@@ -195,8 +201,8 @@ def compare(
     finally:
         runner.close()
     counts = {s: sum(r.status == s for r in result.results) for s in ("FINISHED", "SKIPPED", "FAILED", "KILLED")}
-    if export is not None and counts["FINISHED"]:  # once more with the sweep run closed
-        _export(tracker, env, budget, export)
+    if live_export is not None and counts["FINISHED"]:  # once more, with the sweep run closed
+        live_export.flush()
     resumed = sum(r.status == "FINISHED" and r.resumed for r in result.results)
     console.print(
         f"sweep run {result.parent_run_id}: {counts['FINISHED']} finished ({resumed} of them resumed), "
@@ -211,26 +217,5 @@ def compare(
         raise typer.Exit(1)
 
 
-def _exporting(on_event: Callable[[dict[str, Any]], None], tracker: Any, env: str, budget: str, path: Path):
-    """`on_event`, then after each child that finishes the store's archive rewritten at `path`."""
-
-    def handle(event: dict[str, Any]) -> None:
-        on_event(event)
-        if event["kind"] == "end" and event.get("status") == "FINISHED":
-            _export(tracker, env, budget, path)
-
-    return handle
-
-
-def _export(tracker: Any, env: str, budget: str, path: Path) -> None:
-    """Rewrite the archive at `path` (atomically: archive.export). A failed export is one line and the
-    sweep goes on: its runs are safe in the store, and the next export or `oprl export` writes them."""
-    from oprl_cli.archive import export as write_archive
-    from oprl_cli.tracking import TRACKING_ERRORS
-
-    try:
-        count = write_archive(tracker, env, budget, path)
-    except (ConfigError, OSError, *TRACKING_ERRORS) as exc:  # a store hiccup must not stop the children
-        err.print(f"--export {path}: not written ({exc}); `oprl export` it later", markup=False, soft_wrap=True)
-    else:
-        console.print(f"exported {count} runs of {env} ({budget} budget) to {path}", markup=False)
+def _say(line: str) -> None:
+    (err if line.startswith("--export") else console).print(line, markup=False, soft_wrap=True)

@@ -8,7 +8,7 @@ import gzip
 import pytest
 from conftest import ROOT, flat, one_line_error, oprl
 
-from oprl_cli.archive import KEEP_LAST, MAX_POINTS, MAX_POLICY_BYTES, Archive, downsample, export
+from oprl_cli.archive import KEEP_LAST, MAX_POINTS, MAX_POLICY_BYTES, Archive, LiveExport, downsample, export
 from oprl_cli.runner import experiment_name
 from oprl_cli.tracking import Tracker
 
@@ -120,3 +120,37 @@ def test_several_archives_of_one_env_and_budget_read_as_one(tmp_path, store):
     args = ["table", "--archive", str(early), "--archive", str(COMMITTED[0]), "--out", str(tmp_path / "out")]
     assert "archives of one env and budget only" in flat(one_line_error(oprl(*args)))
     assert not (tmp_path / "out").exists()
+
+
+def test_a_live_export_is_rewritten_after_children_finish_once_per_burst(tmp_path, store):
+    """`oprl compare --export`: a child's end marks the archive stale, the sweep's next event rewrites it
+    (a population's members end together: one export); a killed child writes nothing; a failed write is
+    one line and no exception (the runs are safe in the store)."""
+    tracker = Tracker(store)
+
+    def run(name, status):
+        handle = tracker.start_run(experiment_name("delivery"), name, {"budget": "tiny", "config_hash": name}, {})
+        handle.finish(status)
+
+    out, lines = tmp_path / "live.json.gz", []
+    live = LiveExport(tracker, "delivery", "tiny", out, lines.append)
+    run("a", "FINISHED")
+    run("b", "FINISHED")
+    live.on_event({"run": "a", "kind": "end", "status": "FINISHED"})
+    live.on_event({"run": "b", "kind": "end", "status": "FINISHED"})
+    assert not out.exists() and live.stale
+    live.on_event({"run": "c", "kind": "progress"})
+    assert sorted(r["run_name"] for r in Archive(out).records.values()) == ["a", "b"]
+    assert lines == [f"exported 2 runs of delivery (tiny budget) to {out}"]
+    run("c", "KILLED")
+    live.on_event({"run": "c", "kind": "end", "status": "KILLED"})
+    live.on_event({"run": "d", "kind": "start"})
+    assert len(lines) == 1  # nothing new finished: no export
+    run("d", "FINISHED")
+    live.on_event({"run": "d", "kind": "end", "status": "FINISHED"})
+    live.flush()  # the sweep's end (or an interrupt) writes what is stale
+    assert sorted(r["run_name"] for r in Archive(out).records.values()) == ["a", "b", "d"]
+    (tmp_path / "file").write_text("")
+    broken = LiveExport(tracker, "delivery", "tiny", tmp_path / "file" / "x.json.gz", lines.append)
+    broken.flush()
+    assert lines[-1].startswith(f"--export {tmp_path / 'file' / 'x.json.gz'}: not written (")

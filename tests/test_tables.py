@@ -118,13 +118,14 @@ def test_an_archive_of_the_store_gives_the_same_tables_and_answers_its_reads(swe
     policy = archive.download_torch(rid, "policy.pt")
     assert all((policy[k] == v).all() for k, v in tracker.download_torch(rid, "policy.pt").items())
     assert archive.search_runs("oprl-doom") == []
-    # `oprl compare --export` rewrote the same archive as each child finished, then once the sweep closed
+    # `oprl compare --export` rewrote the same archive as children finished, and once the sweep closed
+    # (when, and how often: test_archive.py's live export test)
     swept_archive = Archive(tmp / "runs-tiny.json.gz")
     assert swept_archive.records.keys() == archive.records.keys()
     exported = [
         int(n) for n in re.findall(r"^exported (\d+) runs of delivery", (tmp / "compare.log").read_text(), re.M)
     ]
-    assert len(exported) == len(children) + 1 and exported == sorted(exported) and exported[-1] == count
+    assert exported == sorted(exported) and exported[-1] == count
 
 
 def test_the_trace_run_is_the_seed_nearest_the_median():
