@@ -155,8 +155,8 @@ class Archive:
         self.env, self.budget = kinds.pop()
         self.path = self.paths[0]
         self.uri = "archive:" + ", ".join(map(str, given))  # tables/report.py's Regenerate line splits it
-        if given != self.paths:  # a folder: the provenance names the files it held
-            self.files = ", ".join(map(str, self.paths))
+        self.files = ", ".join(map(str, self.paths)) if given != self.paths else None
+        """The files a folder held (None: the archives were named): the provenance lists them."""
         self.sources = [(body["exported from"], body["exported"]) for body in bodies]
         """(the store it was exported from, when) of each archive: the provenance of its tables."""
         if len(bodies) == 1:  # one store behind it: the tables' MLflow links point there
