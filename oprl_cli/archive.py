@@ -110,11 +110,20 @@ class LiveExport:
     """The archive at `path` of a store's FINISHED runs of `env` and `budget`, kept current while a sweep
     runs (`oprl compare --export`). A child's end marks it stale; the next event of the sweep (another
     child's start or progress) or `flush` rewrites it, so the members of a population, which end
-    together, cost one export, not one each. `report` gets one line per export or failed export: a
-    failure does not stop the sweep, whose runs are safe in the store."""
+    together, cost one export, not one each. `report` gets one line per export, `warn` one per failed
+    export: a failure does not stop the sweep, whose runs are safe in the store."""
 
-    def __init__(self, tracker: Tracker, env: str, budget: str, path: Path, report: Callable[[str], None]):
-        self.tracker, self.env, self.budget, self.path, self.report = tracker, env, budget, path, report
+    def __init__(
+        self,
+        tracker: Tracker,
+        env: str,
+        budget: str,
+        path: Path,
+        report: Callable[[str], None],
+        warn: Callable[[str], None],
+    ):
+        self.tracker, self.env, self.budget, self.path = tracker, env, budget, path
+        self.report, self.warn = report, warn
         self.stale = False
 
     def on_event(self, event: dict[str, Any]) -> None:
@@ -131,7 +140,7 @@ class LiveExport:
         try:
             count = export(self.tracker, self.env, self.budget, self.path)
         except (ConfigError, OSError, *TRACKING_ERRORS) as exc:
-            self.report(f"--export {self.path}: not written ({exc}); `oprl export` it later")
+            self.warn(f"--export {self.path}: not written ({exc}); `oprl export` it later")
         else:
             self.report(f"exported {count} runs of {self.env} ({self.budget} budget) to {self.path}")
 

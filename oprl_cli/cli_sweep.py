@@ -171,7 +171,7 @@ def compare(
     console.print(
         f"{len(children)} child runs of {env} ({budget} budget) on {runner.workers} worker(s), {where}", markup=False
     )
-    live_export = None if export is None else LiveExport(tracker, env, budget, export, _say)
+    live_export = None if export is None else LiveExport(tracker, env, budget, export, _say(console), _say(err))
 
     def on_event(event: dict[str, Any]) -> None:
         display.on_event(event)
@@ -217,5 +217,6 @@ def compare(
         raise typer.Exit(1)
 
 
-def _say(line: str) -> None:
-    (err if line.startswith("--export") else console).print(line, markup=False, soft_wrap=True)
+def _say(where: Any) -> Any:
+    """One plain line on `where` (the console, or stderr for a failure)."""
+    return lambda line: where.print(line, markup=False, soft_wrap=True)

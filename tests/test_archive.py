@@ -132,8 +132,8 @@ def test_a_live_export_is_rewritten_after_children_finish_once_per_burst(tmp_pat
         handle = tracker.start_run(experiment_name("delivery"), name, {"budget": "tiny", "config_hash": name}, {})
         handle.finish(status)
 
-    out, lines = tmp_path / "live.json.gz", []
-    live = LiveExport(tracker, "delivery", "tiny", out, lines.append)
+    out, lines, warnings = tmp_path / "live.json.gz", [], []
+    live = LiveExport(tracker, "delivery", "tiny", out, lines.append, lines.append)
     run("a", "FINISHED")
     run("b", "FINISHED")
     live.on_event({"run": "a", "kind": "end", "status": "FINISHED"})
@@ -151,6 +151,6 @@ def test_a_live_export_is_rewritten_after_children_finish_once_per_burst(tmp_pat
     live.flush()  # the sweep's end (or an interrupt) writes what is stale
     assert sorted(r["run_name"] for r in Archive(out).records.values()) == ["a", "b", "d"]
     (tmp_path / "file").write_text("")
-    broken = LiveExport(tracker, "delivery", "tiny", tmp_path / "file" / "x.json.gz", lines.append)
+    broken = LiveExport(tracker, "delivery", "tiny", tmp_path / "file" / "x.json.gz", lines.append, warnings.append)
     broken.flush()
-    assert lines[-1].startswith(f"--export {tmp_path / 'file' / 'x.json.gz'}: not written (")
+    assert len(lines) == 2 and warnings[-1].startswith(f"--export {tmp_path / 'file' / 'x.json.gz'}: not written (")
