@@ -87,7 +87,7 @@ def _trainer_sps(cfg) -> tuple[float, dict[str, float]]:
     end = _core_times(cores)
     if marks and marks[0] is not None and end is not None and end[1] > marks[0][1]:
         out["cores_busy"] = (end[0] - marks[0][0]) / (end[1] - marks[0][1])
-    return result.env_steps / result.wall_seconds, out
+    return result.mean_sps, out
 
 
 def _vec_env_sps(cfg, vector_steps: int, n_actions: int) -> float:

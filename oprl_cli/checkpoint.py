@@ -26,10 +26,14 @@ import torch
 
 from oprl_cli.config import ConfigError
 
-FORMAT = 2
-"""Bumped when the layout of a checkpoint changes; older ones are refused with a message. The layout each
-format stands for is pinned by tests/checkpoint_layout.json (tests/test_checkpoint.py): a layout change
-without a bump fails the suite. 2: DQN's Adam state as one flat row per member (issue 17)."""
+FORMAT = 3
+"""Bumped when the layout of a checkpoint changes; formats not in READS are refused with a message. The
+layout each format stands for is pinned by tests/checkpoint_layout.json (tests/test_checkpoint.py): a
+layout change without a bump fails the suite. 2: DQN's Adam state as one flat row per member (issue 17).
+3: each member's training clock (`wall_seconds`, `timed_steps`), so a resumed run's perf/mean_sps covers
+every segment."""
+READS = (2, 3)
+"""The formats this code restores: 2 differs from 3 only by the clock it lacks (its steps stay untimed)."""
 
 _NAME = re.compile(r"^ckpt-(\d{12})\.pt$")
 
@@ -92,8 +96,8 @@ def load_latest(directory: Path) -> Loaded | None:
         except Exception as exc:  # truncated zip, bad pickle, wrong magic number, ...
             skipped.append(f"{path.name}: unreadable ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})")
             continue
-        if not isinstance(state, dict) or state.get("format") != FORMAT:
-            skipped.append(f"{path.name}: not an oprl checkpoint of format {FORMAT}")
+        if not isinstance(state, dict) or state.get("format") not in READS:
+            skipped.append(f"{path.name}: not an oprl checkpoint of format {' or '.join(map(str, READS))}")
             continue
         return Loaded(state, path, skipped)
     raise ConfigError(f"no readable checkpoint in {directory}: " + "; ".join(skipped))

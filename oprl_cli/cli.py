@@ -183,9 +183,7 @@ def _summary(cfg, outcome) -> None:
         best, _ = env.solve_optimal()
         table.add_row(f"DP optimum ({env.objective_names[0]})", str(best))
     table.add_row("env steps / episodes", f"{outcome.env_steps} / {outcome.episodes}")
-    table.add_row(
-        "wall time", f"{outcome.wall_seconds:.1f} s ({outcome.env_steps / outcome.wall_seconds:.0f} env steps/s)"
-    )
+    table.add_row("wall time", f"{outcome.wall_seconds:.1f} s ({outcome.mean_sps:.0f} env steps/s)")
     console.print(table)
     trace = outcome.evaluation.trace
     w_cols = [c for c in trace.columns if c.startswith("w_")]

@@ -65,6 +65,7 @@ class RunOutcome:
     episodes: int
     wall_seconds: float
     evaluation: EvalResult
+    mean_sps: float
 
 
 def _log_evaluation(handle: RunHandle, evaluation: EvalResult, step: int, trace_path: str) -> None:
@@ -319,7 +320,7 @@ def _finish_run(cfg: RunConfig, handle: RunHandle, ckpt: RunCheckpointer, result
     handle.log_metrics(
         {
             "perf/wall_seconds": result.wall_seconds,
-            "perf/mean_sps": result.env_steps / result.wall_seconds,
+            "perf/mean_sps": result.mean_sps,  # over every segment of a resumed run
             # this process's peak so far (a sweep worker runs several children one after the other)
             "perf/peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         },
@@ -329,7 +330,13 @@ def _finish_run(cfg: RunConfig, handle: RunHandle, ckpt: RunCheckpointer, result
     handle.finish("FINISHED")
     checkpoint.remove(ckpt.directory)  # a finished run keeps policy.pt and weight_net.pt; checkpoints can be big
     return RunOutcome(
-        handle.run_id, cfg.run_name, result.env_steps, result.episodes, result.wall_seconds, result.evaluation
+        handle.run_id,
+        cfg.run_name,
+        result.env_steps,
+        result.episodes,
+        result.wall_seconds,
+        result.evaluation,
+        result.mean_sps,
     )
 
 

@@ -50,6 +50,11 @@ class TrainResult:
     env_steps: int
     episodes: int
     wall_seconds: float
+    """The run's training wall time, summed over the processes that trained it (a resumed run: each
+    segment's; the greedy evaluation is not in it)."""
+    timed_steps: int
+    """The env steps trained in `wall_seconds`: `env_steps`, unless the run resumed from a checkpoint that
+    predates this clock (then only the steps trained since)."""
     info: EnvInfo
     learner: Learner
     scheme: RewardScheme
@@ -59,6 +64,11 @@ class TrainResult:
 
     def policy_state(self) -> dict[str, torch.Tensor]:
         return self.learner.policy_state(self.member)
+
+    @property
+    def mean_sps(self) -> float:
+        """Env steps per second of training wall time, over every segment of a resumed run."""
+        return self.timed_steps / self.wall_seconds if self.wall_seconds > 0 else float("nan")
 
 
 def population_key(cfg: RunConfig) -> tuple[Any, ...] | None:
@@ -214,6 +224,15 @@ class _Member:
         self.last_log_time = self.last_progress = time.perf_counter()
         self.error: BaseException | None = None
         self.due = 0
+        # the clock of earlier segments (a resumed run) and where this one started: TrainResult.mean_sps
+        self.wall_before, self.timed_before, self.segment_steps = 0.0, 0, 0
+        self.segment_start = time.perf_counter()
+
+    def wall_seconds(self) -> float:
+        return self.wall_before + time.perf_counter() - self.segment_start
+
+    def timed_steps(self) -> int:
+        return self.timed_before + self.env_steps - self.segment_steps
 
     @property
     def active(self) -> bool:
@@ -238,6 +257,8 @@ class _Member:
             "envs": self.envs.snapshot(self.index),
             "obs": self.obs,
             "running": self.running,
+            "wall_seconds": self.wall_seconds(),
+            "timed_steps": self.timed_steps(),
         }
 
     def restore(self, state: dict[str, Any], learner: Learner, solo: bool) -> None:
@@ -247,6 +268,9 @@ class _Member:
             torch.set_rng_state(state["torch_rng"])
         self.torch_rng = state["torch_rng"]
         self.env_steps, self.episodes = state["env_steps"], state["episodes"]
+        self.segment_steps = self.env_steps
+        # a checkpoint from before the clock was saved: its steps are untimed, not credited to this segment
+        self.wall_before, self.timed_before = state.get("wall_seconds", 0.0), state.get("timed_steps", 0)
         self.last_log_steps = state["last_log_steps"]
         self.recent_main.extend(state["recent_main"])
         self.window = state["window"]
@@ -318,7 +342,8 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
             members.append(_Member(i, spec, info, schemes[i], rngs[i], envs))
             if spec.resume is not None:
                 members[i].restore(spec.resume, learner, solo)
-        start = time.perf_counter()
+        for mem in members:
+            mem.segment_start = time.perf_counter()
         clock = _Clock()
         with stop_requests() as stop:
             while any(mem.active for mem in members):
@@ -385,16 +410,18 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
                 clock.lap("log")
     finally:
         envs.close()
-    wall = time.perf_counter() - start
+    clocks = [(mem.wall_seconds(), mem.timed_steps()) for mem in members]  # the loop's end, before any evaluation
     out: list[TrainResult | BaseException] = []
-    for mem in members:
+    for mem, (wall, timed) in zip(members, clocks, strict=True):
         if mem.error is None:
             _fail_alone(mem, mem.check_parameters, learner)
         if mem.error is not None:
             out.append(mem.error)
             continue
         evaluation = evaluate(mem.cfg, info, learner, mem.scheme, mem.cfg.eval_episodes, member=mem.index)
-        out.append(TrainResult(mem.env_steps, mem.episodes, wall, info, learner, mem.scheme, evaluation, mem.index))
+        out.append(
+            TrainResult(mem.env_steps, mem.episodes, wall, timed, info, learner, mem.scheme, evaluation, mem.index)
+        )
     return out
 
 

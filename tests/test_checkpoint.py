@@ -66,9 +66,24 @@ def test_a_checkpoint_of_another_format_is_refused_with_its_name(tmp_path):
     checkpoint.save(tmp_path, 100, {"learner": {}})
     path = checkpoint.files(tmp_path)[0][1]
     old = checkpoint.torch.load(path, weights_only=False)
-    old["format"] = checkpoint.FORMAT - 1
+    old["format"] = min(checkpoint.READS) - 1
     checkpoint.torch.save(old, path)
-    with pytest.raises(
-        ConfigError, match=f"ckpt-000000000100.pt: not an oprl checkpoint of format {checkpoint.FORMAT}"
-    ):
+    with pytest.raises(ConfigError, match="ckpt-000000000100.pt: not an oprl checkpoint of format 2 or 3"):
         checkpoint.load_latest(tmp_path)
+
+
+def test_a_resumed_run_is_timed_over_every_segment():
+    """perf/mean_sps of a resumed run: its env steps over the wall time of all its segments (format 3's
+    clock), not over the last segment alone; a format 2 checkpoint has no clock, so the steps before it
+    stay untimed rather than credited to the last segment."""
+    cfg = tiny(total_steps=1000)
+    capture = Capture(at=600)
+    train(cfg, checkpointer=capture)
+    state = capture.state
+    assert state["timed_steps"] == state["env_steps"] >= 600 and state["wall_seconds"] > 0
+    resumed = train(cfg, resume=state)
+    assert resumed.env_steps == resumed.timed_steps == 1000
+    assert resumed.wall_seconds > state["wall_seconds"]
+    assert resumed.mean_sps == resumed.timed_steps / resumed.wall_seconds
+    untimed = train(cfg, resume={k: v for k, v in state.items() if k not in ("wall_seconds", "timed_steps")})
+    assert untimed.env_steps == 1000 and untimed.timed_steps == 1000 - state["env_steps"]
