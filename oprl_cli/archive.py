@@ -5,7 +5,10 @@ run's name, status, start time, tags, params and final metrics, the small artifa
 (`ARTIFACTS`; the policy only up to `MAX_POLICY_BYTES`), and every metric history but the speed and loss
 diagnostics (`HISTORIES_LEFT_OUT`: their final values only), downsampled to about `MAX_POINTS` points
 (always keeping the last `KEEP_LAST` points, the minimum and the maximum, so what the tables compute
-from a history — its last episodes, its best value — is exact). One gzip'd JSON file, written
+from a history — its last episodes, its best value — is exact); for each history it downsamples, the
+count and sum of its points in `WINDOWS` equal windows of the run's env steps, so a window mean over
+any divisor of them (eighths, fortieths) is exact too (older archives lack them: `metric_windows` is
+None). One gzip'd JSON file, written
 deterministically (sorted, no timestamp in the gzip header), a few MB for a paper sweep.
 
 `Archive` (over one archive, or several of one env and budget) answers the read calls of `tracking.Tracker` that `oprl_cli.tables` makes (search_runs,
@@ -25,11 +28,12 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import numpy as np
 import torch
 
 from oprl_cli.config import ConfigError
 from oprl_cli.runner import experiment_name
-from oprl_cli.tracking import Tracker
+from oprl_cli.tracking import Tracker, window_stats
 
 FORMAT = 1
 MAX_POLICY_BYTES = 256_000
@@ -38,6 +42,8 @@ ARTIFACTS: dict[str, int | None] = {"config.toml": None, "eval_trace.csv": None,
 size (a Doom trace of 5 x 1,000 greedy steps is ~360 kB of CSV, ~10x smaller gzip'd); its policy
 (delivery's policy maps) up to MAX_POLICY_BYTES: a larger one (Doom's CNN) is left out, no table opens it."""
 MAX_POINTS, KEEP_LAST = 200, 20
+WINDOWS = 80
+"""Windows of a downsampled history's exact window statistics (`window_stats`): 80 = 8 x 10 = 40 x 2."""
 HISTORIES_LEFT_OUT = ("perf/", "train/")
 """Histories no table or figure reads (the trainer's time shares and env steps/s, DQN's loss and Q values):
 their final values stay in `metrics`, their histories in the store. About half of an archive's histories:
@@ -62,6 +68,16 @@ def _record(tracker: Tracker, run: Any) -> dict[str, Any]:
     for name, cap in ARTIFACTS.items():
         if name in listed and (cap is None or (listed[name] or 0) <= cap):
             artifacts[name] = base64.b64encode(tracker.download_bytes(rid, name)).decode()
+    histories, windows = {}, {}
+    total = int(run.data.params.get("total_steps", 0))
+    for key in sorted(run.data.metrics):
+        if key.startswith(HISTORIES_LEFT_OUT):
+            continue
+        points = tracker.metric_history(rid, key)
+        histories[key] = downsample(points)
+        if len(histories[key]) < len(points) and total > 0:
+            counts, sums = window_stats(points, total, WINDOWS)
+            windows[key] = {"total": total, "counts": [int(c) for c in counts], "sums": [float(s) for s in sums]}
     return {
         "run_id": rid,
         "experiment_id": run.info.experiment_id,
@@ -71,11 +87,8 @@ def _record(tracker: Tracker, run: Any) -> dict[str, Any]:
         "tags": dict(sorted(run.data.tags.items())),
         "params": dict(sorted(run.data.params.items())),
         "metrics": dict(sorted(run.data.metrics.items())),
-        "histories": {
-            k: downsample(tracker.metric_history(rid, k))
-            for k in sorted(run.data.metrics)
-            if not k.startswith(HISTORIES_LEFT_OUT)
-        },
+        "histories": histories,
+        "windows": windows,
         "artifacts": artifacts,
     }
 
@@ -213,6 +226,20 @@ class Archive:
 
     def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]:
         return [(int(s), float(v)) for s, v in self.records[run_id]["histories"].get(key, [])]
+
+    def metric_windows(self, run_id: str, key: str, total: int, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Exact: from the exported window statistics (`n` dividing `WINDOWS`), or from a history that was
+        exported whole (shorter than a downsampled one can be); None for a downsampled history without them
+        (an archive from before they were exported, or windows that do not divide `WINDOWS`)."""
+        record = self.records[run_id]
+        stored = record.get("windows", {}).get(key)
+        if stored is not None and stored["total"] == total and WINDOWS % n == 0:
+            counts, sums = np.array(stored["counts"], np.float64), np.array(stored["sums"], np.float64)
+            return counts.reshape(n, -1).sum(axis=1), sums.reshape(n, -1).sum(axis=1)
+        history = self.metric_history(run_id, key)
+        if stored is None and len(history) < MAX_POINTS + KEEP_LAST:
+            return window_stats(history, total, n)
+        return None
 
 
 def archive_files(path: Path) -> list[Path]:

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Protocol
 from urllib.parse import quote, urlparse
 
+import numpy as np
 import torch
 
 from oprl_cli import __version__
@@ -168,6 +169,20 @@ class RunSource(Protocol):
     def metric_keys(self, run_id: str) -> list[str]: ...
 
     def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]: ...
+
+    def metric_windows(self, run_id: str, key: str, total: int, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """`window_stats` of the metric's whole history, or None where only a sample of it is kept."""
+        ...
+
+
+def window_stats(points: list[tuple[int, float]], total: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The count and the sum of the points in each of `n` equal windows of env steps, window i holding the
+    steps s with i = floor(s n / total) (the last window also holds `total` and anything past it). Integer
+    arithmetic: windows of n merge exactly into those of any divisor of n."""
+    steps = np.array([step for step, _ in points], dtype=np.int64)
+    values = np.array([value for _, value in points], dtype=np.float64)
+    idx = np.minimum(steps * n // max(total, 1), n - 1)
+    return np.bincount(idx, minlength=n).astype(np.float64), np.bincount(idx, values, minlength=n)
 
 
 class Tracker:
@@ -319,6 +334,9 @@ class Tracker:
     def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]:
         """(step, value) of every point of a metric."""
         return [(m.step, m.value) for m in self.client.get_metric_history(run_id, key)]
+
+    def metric_windows(self, run_id: str, key: str, total: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        return window_stats(self.metric_history(run_id, key), total, n)
 
     def download_torch(self, run_id: str, path: str) -> Any:
         with tempfile.TemporaryDirectory() as tmp:

@@ -95,6 +95,35 @@ def test_speed_and_loss_histories_are_left_out_with_their_final_values_kept(tmp_
     assert archive.records[rid]["metrics"]["train/loss"] == pytest.approx(0.5 / 3)
 
 
+def test_window_means_from_an_archive_are_those_of_the_whole_history(tmp_path, store):
+    """A downsampled history keeps exact window statistics (80 windows of the run's env steps), so the
+    per-window means of the curves table and figures are those of every episode, not of the ~220 kept;
+    an archive without them (exported before) says so (None); a history kept whole needs none."""
+    tracker = Tracker(store)
+    params = {"budget": "tiny", "config_hash": "h"}
+    handle = tracker.start_run(experiment_name("doom"), "r", params, {"total_steps": 8000})
+    for step in range(0, 8000, 2):  # 4,000 episodes, their kills rising and not evenly sampled
+        handle.log_metrics({"rollout/kills": (step // 1000) ** 2 + step % 7}, step)
+    handle.log_metrics({"eval/kills": 3.0}, 8000)
+    handle.finish("FINISHED")
+    out = tmp_path / "runs.json.gz"
+    export(tracker, "doom", "tiny", out)
+    archive = Archive(out)
+    (rid,) = archive.records
+    assert len(archive.metric_history(rid, "rollout/kills")) <= MAX_POINTS + KEEP_LAST + 2
+    whole = tracker.metric_windows(rid, "rollout/kills", 8000, 8)
+    assert whole[0].tolist() == [500.0] * 8  # each eighth: 500 episodes
+    for n in (8, 40, 80):
+        counts, sums = archive.metric_windows(rid, "rollout/kills", 8000, n)
+        expected_counts, expected_sums = tracker.metric_windows(rid, "rollout/kills", 8000, n)
+        assert counts.tolist() == expected_counts.tolist() and sums == pytest.approx(expected_sums)
+    assert archive.metric_windows(rid, "rollout/kills", 8000, 3) is None  # 3 does not divide 80
+    assert "eval/kills" not in archive.records[rid]["windows"]  # kept whole: exact without them
+    assert archive.metric_windows(rid, "eval/kills", 8000, 8)[1].tolist() == [0.0] * 7 + [3.0]
+    del archive.records[rid]["windows"]  # an archive from before the windows were exported
+    assert archive.metric_windows(rid, "rollout/kills", 8000, 8) is None
+
+
 def test_several_archives_of_one_env_and_budget_read_as_one(tmp_path, store):
     """Runs exported from two stores (two machines) make one table set: `oprl table --archive A --archive B`;
     a run in both is read once; archives of another env or budget are refused in one line."""

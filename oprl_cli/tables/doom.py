@@ -6,6 +6,7 @@ import io
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from oprl_cli import paper
@@ -13,7 +14,7 @@ from oprl_cli.ablation import REFERENCE_TOLERANCE, plot_balancer, reference_fits
 from oprl_cli.collect import MISSING, Cell, Collected, collect
 from oprl_cli.config import RunConfig
 from oprl_cli.stats import fmt_interval
-from oprl_cli.tables.figures import learning_curves, plot_curves
+from oprl_cli.tables.figures import binned, learning_curves, plot_curves
 from oprl_cli.tables.report import TableSet, provenance, run_links
 from oprl_cli.tracking import RunSource
 
@@ -124,6 +125,29 @@ def doom_weights(tracker: RunSource, col: Collected) -> pd.DataFrame:
     return pd.DataFrame(rows) if rows else pd.DataFrame({"setting": [MISSING]})
 
 
+CURVE_WINDOWS = 8
+"""Windows of the training-curve table: eighths of a run's budget (250k env steps at the medium one)."""
+
+
+def doom_curves(tracker: RunSource, col: Collected) -> pd.DataFrame:
+    """Per run, training kills per episode (`rollout/kills`, the exploring policy's episodes) averaged over
+    each eighth of its budget: when a run takes off, seed by seed (the numbers behind Fig. 8)."""
+    rows = []
+    for grid in ("main", "main-late", "fixed", *OPRL_GRIDS, "dynamic11", "dynamic12"):
+        for cell in col.grid(grid):
+            total = cell.configs[0].total_steps
+            edges = np.linspace(0, total, CURVE_WINDOWS + 1)
+            labels = [f"{lo / 1e6:g}-{hi / 1e6:g}M" for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+            for _, run in cell.runs.sort_values("seed").iterrows():
+                row: dict[str, Any] = {"scheme": grid, "setting": cell.setting, "seed": int(run["seed"])}
+                windows, exact = binned(tracker, run["run_id"], "rollout/kills", total, CURVE_WINDOWS)
+                mark = "" if exact else "~"  # an old archive's sample of the history, not every episode
+                row.update({label: mark + _two(value) for label, value in zip(labels, windows, strict=True)})
+                row["greedy kills"] = _two(float(run["kills"]))
+                rows.append(row)
+    return pd.DataFrame(rows) if rows else pd.DataFrame({"setting": [MISSING]})
+
+
 def _two(value: float) -> str:
     return MISSING if pd.isna(value) else f"{value:.2f}"
 
@@ -183,6 +207,12 @@ def doom_tables(
             "OP-RL's learned weights at the rewarded steps of its greedy episodes, per run (the paper's Fig. 10: "
             "w_km rises with health, w_cm falls)",
             doom_weights(tracker, col),
+        ),
+        "curves": (
+            "Training kills per episode (the exploring policy's episodes, `rollout/kills`) averaged over each "
+            "eighth of the budget, per run, beside its greedy kills: the numbers behind Figs. 8a and 8b (~: "
+            "over the ~220 episodes an older archive kept of the run's history, not over every episode)",
+            doom_curves(tracker, col),
         ),
     }
     out.mkdir(parents=True, exist_ok=True)

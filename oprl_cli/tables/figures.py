@@ -8,7 +8,7 @@ import numpy as np
 
 from oprl_cli.collect import Cell
 from oprl_cli.stats import band
-from oprl_cli.tracking import RunSource
+from oprl_cli.tracking import RunSource, window_stats
 
 
 def learning_curves(
@@ -22,18 +22,23 @@ def learning_curves(
             continue
         total = cell.configs[0].total_steps
         edges = np.linspace(0, total, bins + 1)
-        per_seed = []
-        for run_id in cell.runs["run_id"]:
-            hist = tracker.metric_history(run_id, metric)
-            steps = np.array([step for step, _ in hist])
-            values = np.array([value for _, value in hist])
-            idx = np.clip(np.digitize(steps, edges) - 1, 0, bins - 1)
-            sums, counts = np.bincount(idx, values, bins), np.bincount(idx, minlength=bins)
-            with np.errstate(invalid="ignore"):
-                per_seed.append(sums / counts)
+        per_seed = [binned(tracker, run_id, metric, total, bins)[0] for run_id in cell.runs["run_id"]]
         mean, low, high = band(np.array(per_seed))
         curves[f"{cell.grid} {cell.setting}"] = ((edges[:-1] + edges[1:]) / 2, mean, low, high)
     return curves
+
+
+def binned(tracker: RunSource, run_id: str, metric: str, total: int, n: int) -> tuple[np.ndarray, bool]:
+    """The mean of one run's logged `metric` points in each of `n` equal windows of its `total` env steps
+    (`tracking.window_stats`; NaN where a window has none), and whether it is exact: False when the run
+    comes from an archive that kept only a sample of the history (then the means are over that sample:
+    ~200 evenly spaced points, the last 20, the minimum and the maximum)."""
+    stats = tracker.metric_windows(run_id, metric, total, n)
+    exact = stats is not None
+    counts, sums = stats if stats is not None else window_stats(tracker.metric_history(run_id, metric), total, n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means: np.ndarray = sums / counts
+    return means, exact
 
 
 def plot_curves(
