@@ -98,9 +98,10 @@ def _vec_env_sps(cfg, vector_steps: int, n_actions: int) -> float:
     return _random_steps_sps(make_vec_env(cfg), n_actions, vector_steps, cfg.seed)
 
 
-def _learner_ceiling(cfg, repeats: int) -> tuple[float, float, float | None]:
-    """(median seconds per learner update, env steps per update, and for A2C the median seconds of the
-    update's forward pass alone: the rollout's `sequence` without grad) with a full replay / real rollout."""
+def _learner_ceiling(cfg, repeats: int) -> tuple[float, float, float | None, float]:
+    """(median seconds per learner update, env steps per update, for A2C the median seconds of the
+    update's forward pass alone: the rollout's `sequence` without grad, and the median seconds of one
+    `act` call on the run's `n_envs` observations) with a full replay / real rollout."""
     import torch
 
     from oprl_cli import obs as obs_util
@@ -113,9 +114,17 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float, float | None]:
     venv = make_vec_env(cfg)
     obs, _ = venv.reset(seed=cfg.seed)
     steps = 0
+    acts: list[float] = []
+
+    def act(obs: Any, steps: int) -> Any:
+        start = time.perf_counter()
+        actions = learner.act([obs], [steps])[0]
+        acts.append(time.perf_counter() - start)
+        return actions
+
     # fill the learner's storage with real transitions until an update is due
     while True:
-        actions = learner.act([obs], [steps])[0]
+        actions = act(obs, steps)
         step = venv.step(actions)
         learner.observe([0], obs_util.stack_members([obs]), actions[None], stack_steps([step]))
         obs = step.obs
@@ -136,7 +145,7 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float, float | None]:
         times.append(time.perf_counter() - start)
         if cfg.learner == "a2c":  # a fresh rollout for the next timing
             while not learner.updates_due(0, 0, 0):
-                actions = learner.act([obs], [steps])[0]
+                actions = act(obs, steps)
                 step = venv.step(actions)
                 learner.observe([0], obs_util.stack_members([obs]), actions[None], stack_steps([step]))
                 obs = step.obs
@@ -145,7 +154,8 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float, float | None]:
         per_update = cfg.a2c.n_steps * cfg.n_envs
     else:
         per_update = cfg.dqn.train_freq / cfg.dqn.gradient_steps
-    return float(np.median(times)), float(per_update), float(np.median(forwards)) if forwards else None
+    forward = float(np.median(forwards)) if forwards else None
+    return float(np.median(times)), float(per_update), forward, float(np.median(acts))
 
 
 def bench_delivery(sizes: Sizes) -> list[Figure]:
@@ -155,7 +165,7 @@ def bench_delivery(sizes: Sizes) -> list[Figure]:
     figures.append(Figure("delivery", "raw env, 1 env (random actions)", "env steps/s", single))
     vec = [_raw_env_sps(cfg, sizes.env_steps, 8) for _ in range(sizes.repeats)]
     figures.append(Figure("delivery", "raw env, SyncVecEnv of 8", "env steps/s", vec))
-    seconds, per_update, _ = _learner_ceiling(cfg, sizes.update_repeats)
+    seconds, per_update, _, _ = _learner_ceiling(cfg, sizes.update_repeats)
     ceiling = per_update / seconds
     figures.append(
         Figure(
@@ -241,9 +251,9 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
     variants = [(f"torch_threads={default.torch_threads}", default)]
     if default.torch_threads != 1:
         variants.append(("torch_threads=1", resolve("doom", "quick", {**_doom_main(sizes), "torch_threads": 1})))
-    ceilings = {}
+    ceilings, act_seconds = {}, {}
     for label, cfg in variants:
-        seconds, per_update, forward = _learner_ceiling(cfg, max(5, sizes.update_repeats // 5))
+        seconds, per_update, forward, act_seconds[label] = _learner_ceiling(cfg, max(5, sizes.update_repeats // 5))
         ceilings[label] = per_update / seconds
         split = f", its forward pass {forward * 1000:.1f} ms ({forward / seconds:.0%})" if forward else ""
         figures.append(
@@ -253,9 +263,11 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
                 "env steps/s",
                 [ceilings[label]],
                 notes=f"one update ({cfg.a2c.n_steps} steps x {cfg.n_envs} envs) {seconds * 1000:.1f} ms median"
-                + split,
+                + split
+                + f"; acting on {cfg.n_envs} envs {act_seconds[label] * 1000:.2f} ms median",
             )
         )
+    core_limit = _core_limit(cores, float(np.median(one)), ceilings, act_seconds, default.n_envs)
     # interleaved (A, B, A, B, ...): a slower spell of this shared machine hits both settings alike
     runs: dict[str, list[tuple[float, dict[str, float]]]] = {label: [] for label, _ in variants}
     for _ in range(sizes.repeats):
@@ -280,6 +292,20 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
                 ceilings[label],
             )  # fmt: skip
         )
+        if core_limit is not None and label == variants[0][0]:  # issue 36: the loop against what the cores allow
+            limit, costs = core_limit
+            figures.append(
+                Figure(
+                    "doom",
+                    f"A2C trainer (main), {label} / {len(cores)}-core limit from single-core costs",
+                    "env steps/s",
+                    sps,
+                    f"{len(cores)} cores / core time per env step",
+                    limit,
+                    f"core time per env step, each measured on one core above: {costs}; nothing waiting, "
+                    "no contention; target >= 2,000 env steps/s and >= 0.75 of this limit",
+                )
+            )
         if busy:  # issue 36, item 2: what overlapping the loop's phases (env, act, update) could add at most
             top_busy = float(np.median(busy))
             figures.append(
@@ -305,6 +331,24 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
             )
         )
     return figures + bench_doom_fit(sizes)
+
+
+def _core_limit(
+    cores: list[int], engine_sps: float, ceilings: dict[str, float], act_seconds: dict[str, float], n_envs: int
+) -> tuple[float, str] | None:
+    """What the usable cores could give if each env step's work ran on them back to back with no wait
+    (issue 36): cores / (engine + update + acting), each one core's time per env step as measured on one
+    core in this bench (the engine in its pinned process, the update and acting with 1 torch thread);
+    None without a 1-thread measurement."""
+    if "torch_threads=1" not in ceilings:
+        return None
+    parts = {
+        "engine": 1 / engine_sps,
+        "update": 1 / ceilings["torch_threads=1"],
+        "act": act_seconds["torch_threads=1"] / n_envs,
+    }
+    costs = ", ".join(f"{name} {seconds * 1000:.3f} ms" for name, seconds in parts.items())
+    return len(cores) / sum(parts.values()), costs
 
 
 def _doom_main(sizes: Sizes) -> dict[str, Any]:

@@ -9,7 +9,7 @@ import pytest
 from conftest import one_line_error, oprl
 
 from oprl_cli.bench import growth_exponent
-from oprl_cli.bench_envs import _core_times
+from oprl_cli.bench_envs import _core_limit, _core_times
 
 
 def test_the_growth_exponent_of_planted_timings_is_their_power():
@@ -39,6 +39,17 @@ def test_cores_busy_counts_a_core_kept_busy():
     busy, total = end[0] - start[0], end[1] - start[1]
     assert total > 0
     assert 0.8 <= busy / total <= 1.0
+
+
+def test_the_core_limit_is_the_cores_over_the_summed_single_core_costs_of_an_env_step():
+    # planted: an engine at 5,000 env steps/s (0.2 ms), an update worth 2,500 (0.4 ms), acting on 16 envs in
+    # 3.2 ms (0.2 ms an env step): 0.8 ms of one core per env step, so 2 cores allow 2,500 env steps/s
+    ceilings = {"torch_threads=2": 4000.0, "torch_threads=1": 2500.0}
+    acts = {"torch_threads=2": 0.002, "torch_threads=1": 0.0032}
+    limit, costs = _core_limit([0, 1], 5000.0, ceilings, acts, 16)
+    assert limit == pytest.approx(2500.0)
+    assert costs == "engine 0.200 ms, update 0.400 ms, act 0.200 ms"
+    assert _core_limit([0, 1], 5000.0, {"torch_threads=2": 4000.0}, {"torch_threads=2": 0.002}, 16) is None
 
 
 def test_bench_refuses_an_unknown_section(fresh_store):
