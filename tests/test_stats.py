@@ -91,6 +91,9 @@ def test_learning_curves_bin_each_seeds_history_and_band_the_seeds_inside_their_
             assert metric == "rollout/deliveries"
             return histories[run_id]
 
+        def metric_windows(self, run_id, metric, total, n):
+            return None  # a source that keeps no window statistics: the curve bins its history
+
     cfg = dataclasses.replace(RunConfig(), total_steps=400)
     cell = Cell("main", "gamma0.95", [cfg, cfg], pd.DataFrame({"run_id": ["a", "b"]}))
     empty = Cell("fixed", "w0.5-0.5", [cfg], pd.DataFrame({"run_id": []}))
