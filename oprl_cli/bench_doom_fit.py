@@ -3,6 +3,7 @@ each Doom grid's fit (issue 36: the balancer's cost on Doom)."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -26,7 +27,7 @@ def _fit_seconds(cfg: RunConfig, repeats: int) -> tuple[list[float], dict[str, f
     info = probe("doom")
     times, fits, metrics = [], [], {}
     for seed in range(repeats):
-        scheme = fresh_on_buffer(cfg.scheme.oprl, info, BUFFER, seed)
+        scheme = fresh_on_buffer(cfg.scheme.oprl, info, BUFFER, seed, cfg.channels_last)
         start = time.perf_counter()
         metrics = scheme.update()
         times.append(time.perf_counter() - start)
@@ -35,6 +36,7 @@ def _fit_seconds(cfg: RunConfig, repeats: int) -> tuple[list[float], dict[str, f
 
 
 def bench_doom_fit(sizes: Sizes) -> list[Figure]:
+    import numpy as np
     import torch
 
     from oprl_cli.balance.probe import load_buffer
@@ -42,10 +44,13 @@ def bench_doom_fit(sizes: Sizes) -> list[Figure]:
 
     buffer = load_buffer(BUFFER)
     size = f"{len(buffer):,} trajectories, {len(buffer.pack().actions):,} rewarding steps"
-    figures = []
+    figures, medians = [], {}
     before = torch.get_num_threads()
     try:
-        for grid, cfg in expand("doom", "medium", 1, only=list(GRIDS)):
+        runs = [(grid, "", cfg) for grid, cfg in expand("doom", "medium", 1, only=list(GRIDS))]
+        # the first grid's fit with the conv layout runs had before `channels_last` too (the same arithmetic)
+        runs.append((runs[0][0], ", channels_last=false", dataclasses.replace(runs[0][2], channels_last=False)))
+        for grid, layout, cfg in runs:
             torch.set_num_threads(cfg.torch_threads)  # the trainer's threads: the balancer runs with them
             times, metrics = _fit_seconds(cfg, sizes.repeats)
             oprl = cfg.scheme.oprl
@@ -54,7 +59,7 @@ def bench_doom_fit(sizes: Sizes) -> list[Figure]:
             figures.append(
                 Figure(
                     "doom",
-                    f"OP-RL WeightUpdate on the committed Doom buffer, grid {grid} ({fit})",
+                    f"OP-RL WeightUpdate on the committed Doom buffer, grid {grid} ({fit}{layout})",
                     "s",
                     times,
                     notes=f"{size}; {cfg.torch_threads} torch threads"
@@ -62,6 +67,17 @@ def bench_doom_fit(sizes: Sizes) -> list[Figure]:
                     + f"; the fit itself {metrics['fit_share']:.0%} of it (the rest: pairs, diagnostics, reference)",
                 )
             )
+            medians[layout or grid] = float(np.median(times))
     finally:
         torch.set_num_threads(before)
+    first = runs[0][0]
+    figures.append(
+        Figure(
+            "doom",
+            f"OP-RL WeightUpdate speed-up, grid {first}: channels_last over channels_last=false",
+            "ratio",
+            [medians[", channels_last=false"] / medians[first]],
+            notes="medians of the WeightUpdates above",
+        )
+    )
     return figures

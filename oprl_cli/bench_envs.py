@@ -105,9 +105,9 @@ def _learner_ceiling(cfg, repeats: int) -> tuple[float, float, float | None, flo
     import torch
 
     from oprl_cli import obs as obs_util
+    from oprl_cli.assemble import build
     from oprl_cli.learners.a2c import A2C
     from oprl_cli.learners.base import SingleMember
-    from oprl_cli.trainer import build
     from oprl_cli.vec_env import make_vec_env, stack_steps
 
     info, scheme, learner = build(cfg)
@@ -248,9 +248,15 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
     )
     # issue 8's cut: a second torch thread for the learner while the env workers wait (with OpenMP's idle
     # spin shortened, oprl_cli/__init__.py); one thread, the setting before the cut, is measured beside it
+    # and the conv layout: the default channels-last against the contiguous one runs had before it
     variants = [(f"torch_threads={default.torch_threads}", default)]
-    if default.torch_threads != 1:
-        variants.append(("torch_threads=1", resolve("doom", "quick", {**_doom_main(sizes), "torch_threads": 1})))
+    cuts = {
+        "torch_threads=1": ("torch_threads", 1, "issue 8's cut"),
+        "channels_last=false": ("channels_last", False, "the channels-last conv layout"),
+    }
+    for label, (key, value, _) in cuts.items():
+        if getattr(default, key) != value:
+            variants.append((label, resolve("doom", "quick", {**_doom_main(sizes), key: value})))
     ceilings, act_seconds = {}, {}
     for label, cfg in variants:
         seconds, per_update, forward, act_seconds[label] = _learner_ceiling(cfg, max(5, sizes.update_repeats // 5))
@@ -318,13 +324,13 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
                     f"1 / busy = {1 / top_busy:.2f}x (~{np.median(sps) / top_busy:,.0f} env steps/s)",
                 )
             )
-    if len(variants) == 2:
-        (new_label, _), (old_label, _) = variants
+    new_label = variants[0][0]
+    for old_label, _ in variants[1:]:
         ratio = float(np.median([r[0] for r in runs[new_label]]) / np.median([r[0] for r in runs[old_label]]))
         figures.append(
             Figure(
                 "doom",
-                f"A2C trainer speed-up, {new_label} over {old_label} (issue 8's cut)",
+                f"A2C trainer speed-up, {new_label} over {old_label} ({cuts[old_label][2]})",
                 "ratio",
                 [ratio],
                 notes="medians of the interleaved runs above",

@@ -31,7 +31,7 @@ from oprl_cli.settings_io import build, field_paths, flatten, merge, nest, plain
 
 HASH_VERSION = 1
 """Part of every config hash (see RunConfig.config_hash)."""
-_OPERATIONAL = ("checkpoint.", "torch_threads", "grid")
+_OPERATIONAL = ("checkpoint.", "torch_threads", "channels_last", "grid")
 """Settings that change how a run is executed or labelled, not what it computes: left out of the config hash."""
 HASH_BASELINE: dict[str, Any] = json.loads(Path(__file__).with_name("hash_baseline.json").read_text())
 """The value each setting is hashed against (RunConfig.config_hash): the dataclass defaults as they were
@@ -260,6 +260,12 @@ class RunConfig:
     run depend on it, so a sweep never changes it: it places children by `cores` instead). Doom sets 2:
     the update runs while the env workers wait, so a second thread is free then (issue 8: 1,244 -> 1,621
     env steps/s with GOMP_SPINCOUNT lowered in oprl_cli/__init__.py)."""
+    channels_last: bool = True
+    """Convolution weights (and so their activations) in torch's channels-last layout: oneDNN's fast path
+    on CPU, 1.35x on Doom's A2C update and ~2x on the weight net's fit (docs/performance.md). Operational
+    like `torch_threads`: the same arithmetic, summed in another order, so a run's numbers differ from a
+    `false` run's in the last bits (and then diverge as training does); `false` reproduces the runs made
+    before this setting, bit for bit."""
     log_interval: int = 1_000
     """Env steps between logged learner metrics (loss, epsilon, env steps per second)."""
     budget: str = "quick"

@@ -17,13 +17,14 @@ from pathlib import Path
 from typing import Any
 
 from oprl_cli import checkpoint
+from oprl_cli.assemble import build
 from oprl_cli.balance import has_network
 from oprl_cli.config import CheckpointConfig, ConfigError, RunConfig, from_toml
 from oprl_cli.evaluation import EvalResult, evaluate
 from oprl_cli.registry import check_config, make_checked, probe
 from oprl_cli.stops import EnvWorkerDied, Interrupted
 from oprl_cli.tracking import PARENT_TAG, PROCESS_DIED, RunHandle, Tracker
-from oprl_cli.trainer import MemberSpec, ProgressFn, TrainResult, build, train_population
+from oprl_cli.trainer import MemberSpec, ProgressFn, TrainResult, train_population
 
 
 def experiment_name(env: str) -> str:

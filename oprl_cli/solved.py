@@ -121,7 +121,7 @@ def buffer_rows(
     for grid, cfg in fits.items():
         solved, gaps = [], []
         for seed in range(refit_seeds):
-            net = fresh_on_buffer(cfg.scheme.oprl, info, buffer, seed)
+            net = fresh_on_buffer(cfg.scheme.oprl, info, buffer, seed, cfg.channels_last)
             gaps.append(net.update()["balancer/reference_gap_rel"])  # one WeightUpdate of a fresh net
             solved.append(_solve(cfg, scheme_weights(net)))
         rows.append(_row(f"{grid} fit on {buffer.name} ({refit_seeds} fresh nets)", "", cfg, solved, None, gaps))

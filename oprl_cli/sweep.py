@@ -19,11 +19,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from oprl_cli.assemble import population_key
 from oprl_cli.backends.child import Backend, ChildResult, Event, source_fingerprint
 from oprl_cli.config import RunConfig
 from oprl_cli.runner import experiment_name, experiment_note, process_identity, resumable, stale, store_runs_view
 from oprl_cli.tracking import Tracker
-from oprl_cli.trainer import population_key
 
 
 @dataclass(frozen=True)
@@ -164,7 +164,7 @@ def run_sweep(
 def pack_populations(
     members: list[tuple[RunConfig, dict[str, Any]]], cap: int, workers: int
 ) -> list[list[dict[str, Any]]]:
-    """Children that can train as one population (the same `trainer.population_key`) in packs of at most
+    """Children that can train as one population (the same `assemble.population_key`) in packs of at most
     `cap`, at least one pack per worker when there are enough of them (one population process per usable
     core), and as many packs as fill every worker in each wave (5 packs on 2 workers would leave one
     idle for the last wave; 6 smaller ones keep both busy), dealt round-robin so each pack mixes the

@@ -16,20 +16,15 @@ from typing import Any, Protocol, cast
 
 import numpy as np
 import torch
-from gymnasium import spaces
 
 from oprl_cli import obs as obs_util
-from oprl_cli.allocator import keep_freed_memory
-from oprl_cli.balance import RewardScheme, Trajectory, has_network, make_scheme
+from oprl_cli.assemble import build_population
+from oprl_cli.balance import RewardScheme, Trajectory, has_network
 from oprl_cli.config import RunConfig
-from oprl_cli.env_info import EnvInfo, env_info
+from oprl_cli.env_info import EnvInfo
 from oprl_cli.evaluation import EvalResult, evaluate
-from oprl_cli.learners.a2c import A2C
-from oprl_cli.learners.base import Learner, SingleMember, first_bad_parameter
-from oprl_cli.learners.dqn import DQN, DQNMember
-from oprl_cli.learners.networks import QNetwork
+from oprl_cli.learners.base import Learner, first_bad_parameter
 from oprl_cli.population_envs import PopulationEnvs
-from oprl_cli.registry import make_env
 from oprl_cli.stops import Diverged, Interrupted, check_finite, stop_requests
 from oprl_cli.vec_env import StepBatch, stack_steps
 
@@ -69,62 +64,6 @@ class TrainResult:
     def mean_sps(self) -> float:
         """Env steps per second of training wall time, over every segment of a resumed run."""
         return self.timed_steps / self.wall_seconds if self.wall_seconds > 0 else float("nan")
-
-
-def population_key(cfg: RunConfig) -> tuple[Any, ...] | None:
-    """Runs with the same key can train as one population; None for a run that trains alone (A2C, image
-    observations: their cost is arithmetic, not op dispatch)."""
-    if cfg.learner != "dqn":
-        return None
-    d = cfg.dqn
-    return (cfg.env, cfg.n_envs, d.buffer_size, d.batch_size, tuple(d.hidden), cfg.torch_threads)
-
-
-def build(cfg: RunConfig) -> tuple[EnvInfo, RewardScheme, Learner]:
-    """Seed torch and build the scheme and the learner (a population of one) for `cfg` (also `oprl eval`)."""
-    info, schemes, learner, _ = build_population([cfg])
-    return info, schemes[0], learner
-
-
-def build_population(cfgs: list[RunConfig]) -> tuple[EnvInfo, list[RewardScheme], Learner, list[torch.Tensor]]:
-    """Each member built as a single run builds it: torch seeded with its seed, its scheme (OP-RL's weight
-    net draws from torch's RNG), then its Q-network. Returns also each member's torch RNG state after that
-    (a population keeps one per member; a population of one uses torch's global RNG as it goes)."""
-    torch.set_num_threads(cfgs[0].torch_threads)
-    keep_freed_memory()  # allocator.py: an update's tensors reused, not page-faulted in afresh
-    probe = make_env(cfgs[0])
-    info = env_info(probe)
-    probe.close()
-    schemes, inits, rngs = [], [], []
-    for i, cfg in enumerate(cfgs):
-        mine = info if i == 0 else member_info(cfg)
-        torch.manual_seed(cfg.seed)
-        schemes.append(make_scheme(cfg.scheme, mine, np.random.default_rng([cfg.seed, 1])))
-        if cfg.learner == "dqn":
-            assert isinstance(info.action_space, spaces.Discrete)  # registry.check_config refuses other actions
-            inits.append(DQNMember(
-                cfg.dqn, cfg.gamma, cfg.total_steps, np.random.default_rng([cfg.seed, 0]), cfg.discount_ticks,
-                QNetwork(mine.observation_space, int(info.action_space.n), cfg.dqn.hidden),
-            ))  # fmt: skip
-        rngs.append(torch.get_rng_state())
-    if cfgs[0].learner == "a2c":
-        if len(cfgs) > 1:
-            raise ValueError("A2C trains one run per process (population_key is None for it)")
-        cfg = cfgs[0]
-        learner: Learner = SingleMember(A2C(cfg.a2c, info, cfg.gamma, cfg.n_envs, cfg.discount_ticks))
-    else:
-        learner = DQN(inits, info)
-    return info, schemes, learner, rngs
-
-
-def member_info(cfg: RunConfig) -> EnvInfo:
-    """The env info of one member: the members of a population share shapes, not necessarily bounds
-    (e.g. delivery.tight_bounds changes the charges feature's range)."""
-    probe = make_env(cfg)
-    try:
-        return env_info(probe)
-    finally:
-        probe.close()
 
 
 class _Episode:

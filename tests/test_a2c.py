@@ -11,11 +11,12 @@ import torch
 from conftest import EXPERIMENTS, tiny
 
 from oprl_cli import vec_env
+from oprl_cli.assemble import build
 from oprl_cli.experiments import resolve
 from oprl_cli.learners.a2c import n_step_returns
 from oprl_cli.registry import make_env
 from oprl_cli.stops import EnvWorkerDied
-from oprl_cli.trainer import build, train
+from oprl_cli.trainer import train
 from oprl_cli.vec_env import ProcVecEnv, StepBatch, SyncVecEnv
 
 
@@ -147,3 +148,37 @@ def test_a_worker_hung_on_its_dead_engine_is_killed_and_raises_env_worker_died(m
         venv.step(np.zeros(2, np.int64))
     venv.close()
     assert not worker.is_alive() and worker.exitcode == -signal.SIGKILL
+
+
+@pytest.mark.xdist_group("doom")
+def test_channels_last_lays_out_the_convolutions_and_computes_what_the_contiguous_nets_do():
+    """`channels_last` (operational: the same config hash) puts the A2C net's and the weight net's conv
+    weights in channels-last memory, from the same initial values; both nets' outputs agree to rounding."""
+    built = {}
+    for layout in (True, False):
+        cfg = resolve("doom", "quick", {"scheme.name": "oprl", "channels_last": layout}, EXPERIMENTS)
+        _, scheme, learner = build(cfg)
+        built[layout] = cfg, learner.learner.net, scheme.modules()[0]
+    assert built[True][0].config_hash == built[False][0].config_hash
+    for layout, (_, *nets) in built.items():
+        convs = [p for net in nets for p in net.parameters() if p.dim() == 4]
+        assert len(convs) == 4  # 2 conv layers in each of the 2 nets
+        wanted = torch.channels_last if layout else torch.contiguous_format
+        assert all(p.is_contiguous(memory_format=wanted) for p in convs)
+        # (a 1-channel first layer's weight is in both layouts at once; the second layers' 16 are not)
+        assert sum(p.is_contiguous() for p in convs) == (2 if layout else 4)
+    rng = np.random.default_rng(0)
+    obs = {
+        "screen": torch.from_numpy(rng.integers(0, 256, (6, 1, 84, 84), dtype=np.uint8)),
+        "features": torch.from_numpy(rng.random((6, 5), dtype=np.float32)),
+    }
+    actions, starts = torch.arange(6) % 3, torch.zeros(6)
+    with torch.no_grad():
+        (_, fast, fast_w), (_, slow, slow_w) = built[True], built[False]
+        for a, b in zip(fast.state_dict().values(), slow.state_dict().values(), strict=True):
+            assert torch.equal(a, b)  # the same init: the layout moves values, never changes them
+        logits, values, _ = fast.step(obs, fast.initial_state(6), starts)
+        logits_ref, values_ref, _ = slow.step(obs, slow.initial_state(6), starts)
+        torch.testing.assert_close(logits, logits_ref, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(values, values_ref, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(fast_w(obs, actions), slow_w(obs, actions), rtol=1e-5, atol=1e-6)

@@ -56,7 +56,7 @@ def test_freed_tensors_come_back_from_the_heap_without_page_faults():
 def test_a_population_process_fixes_the_allocator():
     code = (
         "import dataclasses, json; from oprl_cli import allocator; from oprl_cli.experiments import expand;"
-        "from oprl_cli.trainer import build_population;"
+        "from oprl_cli.assemble import build_population;"
         "c = [dataclasses.replace(c, total_steps=10) for _, c in expand('delivery', 'quick')][:2];"
         "build_population(c); print(json.dumps(allocator._done))"
     )

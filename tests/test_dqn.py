@@ -6,9 +6,10 @@ import pytest
 import torch
 from conftest import tiny
 
+from oprl_cli.assemble import build
 from oprl_cli.config import TICKING_ENVS
 from oprl_cli.registry import make_env
-from oprl_cli.trainer import build, train
+from oprl_cli.trainer import train
 
 
 def test_td_target_bootstraps_on_truncation_but_not_termination():

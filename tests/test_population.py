@@ -5,8 +5,9 @@ import pytest
 import torch
 from conftest import tiny
 
+from oprl_cli.assemble import population_key
 from oprl_cli.registry import make_env
-from oprl_cli.trainer import MemberSpec, population_key, train, train_population
+from oprl_cli.trainer import MemberSpec, train, train_population
 from oprl_cli.vec_env import StepBatch
 
 OPRL_SMALL = {"scheme.oprl.capacity": 20, "scheme.oprl.retain": 10, "scheme.oprl.weight_updates": 20}

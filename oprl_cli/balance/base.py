@@ -56,6 +56,10 @@ class RewardScheme:
                 out[rows] = (w * rewards[rows]).sum(-1)
             return out
 
+    def modules(self) -> list[torch.nn.Module]:
+        """The networks the scheme learns (OP-RL's weight net), for the trainer to lay out (`set_layout`)."""
+        return []
+
     def constant_weights(self) -> torch.Tensor | None:
         """[reward_dim] weights when they never depend on (s, a) or on training (main-only, fixed), else
         None: a population scalarises all such members' batches in one operation."""

@@ -77,6 +77,9 @@ class OPRL(RewardScheme):
             self.net.parameters(), lr=self.cfg.learning_rate, weight_decay=self.cfg.weight_decay, fused=True
         )
 
+    def modules(self) -> list[torch.nn.Module]:
+        return [self.net]  # a refit loads a fresh init into this module: its layout stays
+
     def weights(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         weights: torch.Tensor = self.net(obs, actions)
         return weights

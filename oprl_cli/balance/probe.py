@@ -66,14 +66,17 @@ def load_buffer(path: Path) -> TrajectoryBuffer:
     return buffer
 
 
-def fresh_on_buffer(cfg: OPRLConfig, info: EnvInfo, path: Path, seed: int) -> OPRL:
+def fresh_on_buffer(cfg: OPRLConfig, info: EnvInfo, path: Path, seed: int, channels_last: bool = True) -> OPRL:
     """A freshly initialised OP-RL scheme (torch and its pair RNG seeded with `seed`) holding a fresh copy
     of the buffer saved at `path`: its `update()` is one WeightUpdate of a new net on that buffer (and
-    retains its top K afterwards, so every refit takes its own copy)."""
+    retains its top K afterwards, so every refit takes its own copy). Its net is laid out as a run's is
+    (`channels_last`, RunConfig's default; `assemble.build_population`)."""
     from oprl_cli.balance.oprl import OPRL
+    from oprl_cli.learners.networks import set_layout
 
     torch.manual_seed(seed)
     scheme = OPRL(cfg, info, np.random.default_rng(seed))
+    set_layout(scheme.net, channels_last)
     scheme.buffer = load_buffer(path)
     return scheme
 

@@ -28,6 +28,14 @@ class BoxScaler(nn.Module):
         return (obs.flatten(1) - self.low) * self.scale
 
 
+def set_layout(module: nn.Module, channels_last: bool) -> None:
+    """Put `module`'s 4-D parameters (its convolutions') in torch's channels-last layout, or back in the
+    contiguous one (`RunConfig.channels_last`); a module without convolutions is left as it is. A conv
+    whose weight is channels-last takes its input in that layout too, with no change to the caller."""
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    module.to(memory_format=layout)  # type: ignore[call-overload]  # (torch's stubs omit memory_format)
+
+
 CNNS = ("small", "nature")
 
 

@@ -148,7 +148,7 @@ def policy_map(
     """Greedy action of a run's Q-network on every cell, per battery level: [len(batteries), size, size].
     The observations are the env's own (`observe` of each state), so the map follows its encoding."""
     from envs.delivery import DeliveryState
-    from oprl_cli.trainer import build
+    from oprl_cli.assemble import build
 
     cfg = from_toml(tracker.download_text(run_id, "config.toml"))
     _, _, learner = build(cfg)
