@@ -8,8 +8,10 @@ from gymnasium import spaces
 
 from oprl_cli.balance import Trajectory, make_scheme
 from oprl_cli.balance.buffer import TrajectoryBuffer
+from oprl_cli.balance.preference import preference_loss
 from oprl_cli.config import ConfigError, OPRLConfig, SchemeConfig
 from oprl_cli.env_info import EnvInfo
+from oprl_cli.learners.networks import set_layout
 
 DELIVERY = EnvInfo(
     spaces.Box(np.array([0, 0, -1, 0], np.float32), np.array([24, 20, 24, 100], np.float32)),
@@ -147,6 +149,52 @@ def test_oprl_weight_net_on_screens_scalarizes_only_rewarding_rows():
     w = scheme.weights(obs, torch.tensor([0, 3, 4])).detach()
     assert torch.allclose(w.sum(-1), torch.ones(3))
     assert r.tolist() == pytest.approx([0.0, float(w[1, 0]), float(w[2, 2])])
+
+
+def _screen_trajectories(n: int, rng: np.random.Generator) -> list[Trajectory]:
+    """`n` short random trajectories of DOOM's spaces: random screens, features, actions and 0/1 rewards."""
+    out = []
+    for _ in range(n):
+        steps = int(rng.integers(2, 5))
+        obs = {
+            "screen": rng.integers(0, 256, (steps, 1, 36, 36), dtype=np.uint8),
+            "features": rng.uniform(0, 40, (steps, 5)).astype(np.float32),
+        }
+        out.append(Trajectory(obs, rng.integers(0, 11, steps), rng.integers(0, 2, (steps, 3)).astype(np.float32)))
+    return out
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_a_channels_last_weight_net_computes_eq9_and_its_gradient_as_the_contiguous_one_does(optimizer):
+    """`channels_last` changes the conv weights' memory order, not eq. (9): from the same init both layouts
+    give the same loss and gradient on the buffer's pairs, to rounding, and a WeightUpdate with either
+    optimiser runs on the channels-last net and lowers the loss (torch's L-BFGS flattens grads by view,
+    which a channels-last grad refuses). Whole fits are compared only with Adam: an L-BFGS line search
+    can take another path from a rounding difference."""
+    cfg = OPRLConfig(capacity=6, retain=3, weight_updates=15, pair_batch=8, optimizer=optimizer, logit_bound=4.0)
+    trajectories = _screen_trajectories(6, np.random.default_rng(0))
+    grads, ends = {}, {}
+    for layout in (True, False):
+        torch.manual_seed(0)
+        scheme = make_scheme(SchemeConfig(name="oprl", oprl=cfg), DOOM, np.random.default_rng(0))
+        net = scheme.modules()[0]
+        set_layout(net, layout)
+        for trajectory in trajectories:
+            scheme.observe_episode(trajectory)
+        packed, pairs = scheme.buffer.pack(), scheme.buffer.ordered_pairs()
+        learned = scheme.learned_returns(packed, np.arange(len(trajectories)))
+        start = preference_loss(learned[pairs[:, 0]], learned[pairs[:, 1]])
+        start.backward()
+        grads[layout] = torch.cat([p.grad.flatten() for p in net.parameters()]), start.item()
+        metrics = scheme.update()
+        ends[layout] = metrics["balancer/loss_end"]
+        assert metrics["balancer/loss_end"] < start.item()
+        wanted = torch.channels_last if layout else torch.contiguous_format
+        assert all(p.is_contiguous(memory_format=wanted) for p in net.parameters() if p.dim() == 4)
+    assert grads[True][1] == pytest.approx(grads[False][1], rel=1e-6)
+    torch.testing.assert_close(grads[True][0], grads[False][0], rtol=1e-4, atol=1e-7)
+    if optimizer == "adam":
+        assert ends[True] == pytest.approx(ends[False], rel=1e-4)
 
 
 def _scripted_episode(env, charge_below: int, farm_after: int, rng, eps: float = 0.1) -> Trajectory:

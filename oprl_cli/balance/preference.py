@@ -88,11 +88,15 @@ def _fit_full_batch(
     where it stopped with an empty curvature memory while they lower the loss. No pair is sampled: no RNG
     is drawn."""
     losses: list[float] = []
+    params = [p for group in optimizer.param_groups for p in group["params"]]
 
     def closure() -> torch.Tensor:
         optimizer.zero_grad(set_to_none=True)
         loss = _loss(returns_of, pairs, cfg.label_noise)
         loss.backward()
+        for p in params:  # torch's L-BFGS flattens each grad with view(-1): a channels-last one cannot be
+            if p.grad is not None and not p.grad.is_contiguous():
+                p.grad = p.grad.contiguous()
         losses.append(loss.item())
         return loss
 
