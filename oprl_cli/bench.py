@@ -242,8 +242,21 @@ def run(sections: list[str], sizes: Sizes, on_section: Callable[[str], None] = l
         "python": platform.python_version(),
         "torch": torch.__version__,
         "platform": platform.platform(),
+        # the kernels oneDNN picks (and so, e.g., what channels-last convolutions gain) depend on the CPU
+        "cpu": f"{_cpu_model()}, torch {torch.backends.cpu.get_cpu_capability()}",
     }
     return BenchResult(figures, sizes, machine)
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), or the platform's processor string elsewhere."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def write(result: BenchResult, out: Path, command: str) -> list[Path]:
