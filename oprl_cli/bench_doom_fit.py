@@ -14,6 +14,9 @@ BUFFER = Path(__file__).resolve().parent.parent / "results" / "doom" / "buffers"
 """A Doom OP-RL buffer (392 trajectories, 1,343 rewarding steps; results/doom/buffers/README.md)."""
 
 
+CONTIGUOUS = ", channels_last=false"
+"""The label of the WeightUpdate timed in the layout runs had before `RunConfig.channels_last`."""
+
 GRIDS = ("oprl", "oprl-lbfgs")
 """Doom's OP-RL grids in experiments.toml: the Adam fit and the L-BFGS one (issue 35)."""
 
@@ -44,12 +47,14 @@ def bench_doom_fit(sizes: Sizes) -> list[Figure]:
 
     buffer = load_buffer(BUFFER)
     size = f"{len(buffer):,} trajectories, {len(buffer.pack().actions):,} rewarding steps"
-    figures, medians = [], {}
+    figures: list[Figure] = []
+    medians: dict[tuple[str, str], float] = {}
     before = torch.get_num_threads()
     try:
         runs = [(grid, "", cfg) for grid, cfg in expand("doom", "medium", 1, only=list(GRIDS))]
-        # the first grid's fit with the conv layout runs had before `channels_last` too (the same arithmetic)
-        runs.append((runs[0][0], ", channels_last=false", dataclasses.replace(runs[0][2], channels_last=False)))
+        first, first_cfg = runs[0][0], runs[0][2]
+        if first_cfg.channels_last:  # the first grid's fit in the contiguous layout too (the same arithmetic)
+            runs.append((first, CONTIGUOUS, dataclasses.replace(first_cfg, channels_last=False)))
         for grid, layout, cfg in runs:
             torch.set_num_threads(cfg.torch_threads)  # the trainer's threads: the balancer runs with them
             times, metrics = _fit_seconds(cfg, sizes.repeats)
@@ -67,17 +72,17 @@ def bench_doom_fit(sizes: Sizes) -> list[Figure]:
                     + f"; the fit itself {metrics['fit_share']:.0%} of it (the rest: pairs, diagnostics, reference)",
                 )
             )
-            medians[layout or grid] = float(np.median(times))
+            medians[grid, layout] = float(np.median(times))
     finally:
         torch.set_num_threads(before)
-    first = runs[0][0]
-    figures.append(
-        Figure(
-            "doom",
-            f"OP-RL WeightUpdate speed-up, grid {first}: channels_last over channels_last=false",
-            "ratio",
-            [medians[", channels_last=false"] / medians[first]],
-            notes="medians of the WeightUpdates above",
+    if (first, CONTIGUOUS) in medians:
+        figures.append(
+            Figure(
+                "doom",
+                f"OP-RL WeightUpdate speed-up, grid {first}: channels_last over channels_last=false",
+                "ratio",
+                [medians[first, CONTIGUOUS] / medians[first, ""]],
+                notes="medians of the WeightUpdates above",
+            )
         )
-    )
     return figures
