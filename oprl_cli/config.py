@@ -261,8 +261,8 @@ class RunConfig:
     the update runs while the env workers wait, so a second thread is free then (issue 8: 1,244 -> 1,621
     env steps/s with GOMP_SPINCOUNT lowered in oprl_cli/__init__.py)."""
     channels_last: bool = True
-    """Convolution weights (and so their activations) in torch's channels-last layout: oneDNN's fast path
-    on CPU, 1.35x on Doom's A2C update and ~2x on the weight net's fit (docs/performance.md). Operational
+    """Convolution weights (and so their activations) in torch's channels-last layout: oneDNN's faster
+    CPU path for the screen CNN (what it gains: `oprl bench --only doom`, docs/performance.md). Operational
     like `torch_threads`: the same arithmetic, summed in another order, so a run's numbers differ from a
     `false` run's in the last bits (and then diverge as training does); `false` reproduces the runs made
     before this setting, bit for bit."""

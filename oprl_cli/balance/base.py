@@ -57,7 +57,7 @@ class RewardScheme:
             return out
 
     def modules(self) -> list[torch.nn.Module]:
-        """The networks the scheme learns (OP-RL's weight net), for the trainer to lay out (`set_layout`)."""
+        """The networks the scheme learns (OP-RL's weight net), laid out when a run is built (`assemble`)."""
         return []
 
     def constant_weights(self) -> torch.Tensor | None:

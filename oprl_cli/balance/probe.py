@@ -19,7 +19,7 @@ import torch
 
 from oprl_cli.balance.buffer import TrajectoryBuffer
 from oprl_cli.balance.op_pareto import by_absolute_clause
-from oprl_cli.config import CLAUSES, ConfigError, OPRLConfig
+from oprl_cli.config import CLAUSES, ConfigError, OPRLConfig, RunConfig
 from oprl_cli.obs import concat, index
 
 if TYPE_CHECKING:
@@ -66,11 +66,13 @@ def load_buffer(path: Path) -> TrajectoryBuffer:
     return buffer
 
 
-def fresh_on_buffer(cfg: OPRLConfig, info: EnvInfo, path: Path, seed: int, channels_last: bool = True) -> OPRL:
+def fresh_on_buffer(
+    cfg: OPRLConfig, info: EnvInfo, path: Path, seed: int, channels_last: bool = RunConfig.channels_last
+) -> OPRL:
     """A freshly initialised OP-RL scheme (torch and its pair RNG seeded with `seed`) holding a fresh copy
     of the buffer saved at `path`: its `update()` is one WeightUpdate of a new net on that buffer (and
     retains its top K afterwards, so every refit takes its own copy). Its net is laid out as a run's is
-    (`channels_last`, RunConfig's default; `assemble.build_population`)."""
+    (`channels_last`: RunConfig's default unless given; `assemble.build_population`)."""
     from oprl_cli.balance.oprl import OPRL
     from oprl_cli.learners.networks import set_layout
 
