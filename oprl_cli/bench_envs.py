@@ -67,8 +67,9 @@ def _core_times(cores: list[int]) -> tuple[float, float] | None:
 
 def _trainer_sps(cfg) -> tuple[float, dict[str, float]]:
     """Env steps/s of the training loop alone (no tracking; evaluation excluded) and its time shares, with
-    `cores_busy`: the share of the usable cores' time that something ran during the loop (the ceiling on
-    what overlapping its phases can add is 1 / cores_busy)."""
+    `cores_busy`: the share of the usable cores' time that something ran during the loop (filling the idle
+    time alone adds at most 1 / cores_busy; overlap can add more where it replaces waiting or spinning
+    threads, which count as busy, with work)."""
     from oprl_cli.trainer import train
 
     shares: dict[str, list[float]] = {}
@@ -88,6 +89,39 @@ def _trainer_sps(cfg) -> tuple[float, dict[str, float]]:
     if marks and marks[0] is not None and end is not None and end[1] > marks[0][1]:
         out["cores_busy"] = (end[0] - marks[0][0]) / (end[1] - marks[0][1])
     return result.mean_sps, out
+
+
+def _trainer_child(cfg, out) -> None:
+    out.put(_trainer_sps(cfg))
+
+
+def _trainer_sps_in_process(cfg, env: dict[str, str]) -> tuple[float, dict[str, float]]:
+    """`_trainer_sps` in a fresh (spawned) process whose environment has `env` on top of this one's."""
+    import multiprocessing as mp
+    import queue
+
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    saved = {key: os.environ.get(key) for key in env}
+    os.environ.update(env)
+    try:
+        proc = ctx.Process(target=_trainer_child, args=(cfg, out))
+        proc.start()
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key)
+            else:
+                os.environ[key] = value
+    while True:
+        try:
+            result: tuple[float, dict[str, float]] = out.get(timeout=5)
+        except queue.Empty:
+            if not proc.is_alive():
+                raise RuntimeError(f"the bench's trainer process exited with code {proc.exitcode}") from None
+            continue
+        proc.join()
+        return result
 
 
 def _vec_env_sps(cfg, vector_steps: int, n_actions: int) -> float:
@@ -248,17 +282,27 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
     )
     # issue 8's cut: a second torch thread for the learner while the env workers wait (with OpenMP's idle
     # spin shortened, oprl_cli/__init__.py); one thread, the setting before the cut, is measured beside it
-    # and the conv layout: the default channels-last against the contiguous one runs had before it
+    # and the conv layout: the default channels-last against the contiguous one runs had before it; and
+    # double-buffered sampling, a candidate not adopted, against the default serial loop (the trainer only:
+    # the update is the same)
     variants = [(f"torch_threads={default.torch_threads}", default)]
-    cuts = {
+    cuts: dict[str, tuple[str, Any, str]] = {
         "torch_threads=1": ("torch_threads", 1, "issue 8's cut"),
         "channels_last=false": ("channels_last", False, "the channels-last conv layout"),
+        "double_buffer=true": ("double_buffer", True, "double-buffered sampling, not the default"),
     }
     for label, (key, value, _) in cuts.items():
         if getattr(default, key) != value:
             variants.append((label, resolve("doom", "quick", {**_doom_main(sizes), key: value})))
+    # and libgomp's idle threads not spinning at all: how much of the loop's busy time is spinning (the
+    # default run in a fresh process whose environment sets it: libgomp reads it once, when torch loads)
+    spins = {"GOMP_SPINCOUNT=0": {"GOMP_SPINCOUNT": "0"}}
+    cuts.update({label: ("", None, "idle OpenMP threads sleep at once") for label in spins})
+    variants += [(label, default) for label in spins]
     ceilings, act_seconds = {}, {}
     for label, cfg in variants:
+        if label == "double_buffer=true" or label in spins:  # the same update: the ceiling of the default
+            continue
         seconds, per_update, forward, act_seconds[label] = _learner_ceiling(cfg, max(5, sizes.update_repeats // 5))
         ceilings[label] = per_update / seconds
         split = f", its forward pass {forward * 1000:.1f} ms ({forward / seconds:.0%})" if forward else ""
@@ -278,7 +322,7 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
     runs: dict[str, list[tuple[float, dict[str, float]]]] = {label: [] for label, _ in variants}
     for _ in range(sizes.repeats):
         for label, cfg in variants:
-            runs[label].append(_trainer_sps(cfg))
+            runs[label].append(_trainer_sps_in_process(cfg, spins[label]) if label in spins else _trainer_sps(cfg))
     for label, cfg in variants:
         sps = [r[0] for r in runs[label]]
         busy = [r[1].pop("cores_busy") for r in runs[label] if "cores_busy" in r[1]]
@@ -288,16 +332,17 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
         figures.append(
             Figure("doom", f"A2C trainer (main), {label} / {raw_name}", "env steps/s", sps, raw_name, raw_limit, note)
         )
-        figures.append(
-            Figure(
-                "doom",
-                f"A2C trainer (main), {label} / its learner ceiling",
-                "env steps/s",
-                sps,
-                "ceiling",
-                ceilings[label],
-            )  # fmt: skip
-        )
+        if label in ceilings:
+            figures.append(
+                Figure(
+                    "doom",
+                    f"A2C trainer (main), {label} / its learner ceiling",
+                    "env steps/s",
+                    sps,
+                    "ceiling",
+                    ceilings[label],
+                )  # fmt: skip
+            )
         if core_limit is not None and label == variants[0][0]:  # issue 36: the loop against what the cores allow
             limit, costs = core_limit
             figures.append(
@@ -320,19 +365,24 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
                     f"cores busy during the A2C trainer loop (main), {label}",
                     "share",
                     busy,
-                    notes=f"{len(cores)} cores, /proc/stat; overlap can speed the loop up by at most "
-                    f"1 / busy = {1 / top_busy:.2f}x (~{np.median(sps) / top_busy:,.0f} env steps/s)",
+                    notes=f"{len(cores)} cores, /proc/stat; filling the idle time alone would give at most "
+                    f"1 / busy = {1 / top_busy:.2f}x (~{np.median(sps) / top_busy:,.0f} env steps/s); busy time "
+                    "includes threads waiting and spinning",
                 )
             )
-    new_label = variants[0][0]
-    for old_label, _ in variants[1:]:
-        ratio = float(np.median([r[0] for r in runs[new_label]]) / np.median([r[0] for r in runs[old_label]]))
+    default_label = variants[0][0]
+    median = {label: float(np.median([r[0] for r in runs[label]])) for label, _ in variants}
+    for other, _ in variants[1:]:
+        # an earlier setting: the default's speed-up over it; a candidate: its own over the default
+        num, den = (
+            (default_label, other) if other in ("torch_threads=1", "channels_last=false") else (other, default_label)
+        )
         figures.append(
             Figure(
                 "doom",
-                f"A2C trainer speed-up, {new_label} over {old_label} ({cuts[old_label][2]})",
+                f"A2C trainer speed-up, {num} over {den} ({cuts[other][2]})",
                 "ratio",
-                [ratio],
+                [median[num] / median[den]],
                 notes="medians of the interleaved runs above",
             )
         )

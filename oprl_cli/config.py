@@ -31,7 +31,7 @@ from oprl_cli.settings_io import build, field_paths, flatten, merge, nest, plain
 
 HASH_VERSION = 1
 """Part of every config hash (see RunConfig.config_hash)."""
-_OPERATIONAL = ("checkpoint.", "torch_threads", "channels_last", "grid")
+_OPERATIONAL = ("checkpoint.", "torch_threads", "channels_last", "double_buffer", "grid")
 """Settings that change how a run is executed or labelled, not what it computes: left out of the config hash."""
 HASH_BASELINE: dict[str, Any] = json.loads(Path(__file__).with_name("hash_baseline.json").read_text())
 """The value each setting is hashed against (RunConfig.config_hash): the dataclass defaults as they were
@@ -266,6 +266,19 @@ class RunConfig:
     like `torch_threads`: the same arithmetic, summed in another order, so a run's numbers differ from a
     `false` run's in the last bits (and then diverge as training does); `false` reproduces the runs made
     before this setting, bit for bit."""
+    double_buffer: bool = False
+    """Double-buffered sampling (issue 36, item 2; Sample Factory's scheme), not the default: in a run
+    alone whose envs step in >= 2 env worker processes, the policy acts on one worker's envs and sends
+    them their actions, then acts on the next worker's while the first worker's engines step. Still
+    on-policy: every action of a vector step comes from the same policy; the update waits for the whole
+    rollout. On the 2-core machine it is slower than the serial loop (`oprl bench --only doom`, its
+    speed-up row; docs/performance.md): both cores are already busy in each phase, the workers stepping
+    side by side and the policy on 2 threads, so splitting a phase only loses that parallelism. It may
+    pay where the cores outnumber what one phase uses. Operational like `torch_threads`: the actions
+    are drawn from the same RNG in the same order, so a run takes the same actions as with `false`
+    unless a forward pass on one worker's envs rounds otherwise than one on all (it may: 2 envs against
+    4 differ by 1.5e-8 in the LSTM state; Doom's 8 against 16 are equal on this project's machine).
+    Elsewhere (no env workers, a population) it changes nothing."""
     log_interval: int = 1_000
     """Env steps between logged learner metrics (loss, epsilon, env steps per second)."""
     budget: str = "quick"

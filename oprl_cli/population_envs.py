@@ -10,7 +10,7 @@ run resumes whichever way it is stepped.
 from __future__ import annotations
 
 import pickle
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -119,6 +119,24 @@ class PopulationEnvs:
                 except Exception as exc:  # noqa: BLE001 -- this member's envs failed: it fails alone
                     out[m] = exc
         return out
+
+    def parts(self, m: int) -> int:
+        """The env worker processes member m's envs step in (0: in this process)."""
+        venv = self.own.get(m)
+        return len(venv.remotes) if isinstance(venv, ProcVecEnv) else 0
+
+    def act_and_step(
+        self, m: int, act: Callable[[slice], np.ndarray]
+    ) -> tuple[np.ndarray | None, StepBatch | BaseException]:
+        """Member m's envs stepped one worker at a time, `act(rows)` choosing each worker's actions as it
+        goes (`ProcVecEnv.act_and_step`; `parts(m)` >= 1): all its actions and its step, or (None, the
+        exception its envs raised)."""
+        venv = self.own[m]
+        assert isinstance(venv, ProcVecEnv)  # the trainer asks `parts` first
+        try:
+            return venv.act_and_step(act)
+        except Exception as exc:  # noqa: BLE001 -- this member's envs failed: it fails alone
+            return None, exc
 
     def snapshot(self, m: int) -> bytes | None:
         """Member m's envs pickled, or None when they cannot be (an engine process)."""

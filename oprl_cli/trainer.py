@@ -23,7 +23,7 @@ from oprl_cli.balance import RewardScheme, Trajectory, has_network
 from oprl_cli.config import RunConfig
 from oprl_cli.env_info import EnvInfo
 from oprl_cli.evaluation import EvalResult, evaluate
-from oprl_cli.learners.base import Learner, first_bad_parameter
+from oprl_cli.learners.base import Learner, SingleMember, first_bad_parameter
 from oprl_cli.population_envs import PopulationEnvs
 from oprl_cli.stops import Diverged, Interrupted, check_finite, stop_requests
 from oprl_cli.vec_env import StepBatch, stack_steps
@@ -284,15 +284,20 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
         for mem in members:
             mem.segment_start = time.perf_counter()
         clock = _Clock()
+        # double-buffered sampling (RunConfig.double_buffer): a run alone, its envs in >= 2 worker processes
+        in_parts = solo and specs[0].cfg.double_buffer and isinstance(learner, SingleMember) and envs.parts(0) > 1
         with stop_requests() as stop:
             while any(mem.active for mem in members):
                 # 1. act in every member's envs with its exploring policy
                 live = [mem for mem in members if mem.active]
-                actions = learner.act(
-                    [mem.obs for mem in members], [m.env_steps if m.active else None for m in members]
-                )
-                clock.lap("act")
-                steps = envs.step(actions, [mem.index for mem in live])
+                if in_parts:
+                    actions, steps = _act_in_parts(members[0], cast(SingleMember, learner), envs, clock)
+                else:
+                    actions = learner.act(
+                        [mem.obs for mem in members], [m.env_steps if m.active else None for m in members]
+                    )
+                    clock.lap("act")
+                    steps = envs.step(actions, [mem.index for mem in live])
                 clock.lap("env")
                 stepped = []
                 for mem in live:
@@ -362,6 +367,23 @@ def train_population(specs: list[MemberSpec]) -> list[TrainResult | BaseExceptio
             TrainResult(mem.env_steps, mem.episodes, wall, timed, info, learner, mem.scheme, evaluation, mem.index)
         )
     return out
+
+
+def _act_in_parts(
+    mem: _Member, learner: SingleMember, envs: PopulationEnvs, clock: _Clock
+) -> tuple[list[np.ndarray], dict[int, StepBatch | BaseException]]:
+    """Phase 1 double-buffered: the policy acts on one env worker's envs at a time, and each worker steps
+    as soon as its actions are chosen, while the policy acts on the next one's (`ProcVecEnv.act_and_step`)."""
+
+    def act(rows: slice) -> np.ndarray:
+        clock.lap("env")
+        chosen = learner.act_rows(obs_util.index(mem.obs, rows), mem.env_steps, rows)
+        clock.lap("act")
+        return chosen
+
+    actions, step = envs.act_and_step(mem.index, act)
+    # where the envs failed there are no actions to store: the member ends with `step`, its error
+    return [actions if actions is not None else np.zeros(mem.cfg.n_envs, np.int64)], {mem.index: step}
 
 
 def _fail_alone(mem: _Member, work: Callable[..., None], *args: Any) -> None:

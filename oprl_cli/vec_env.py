@@ -342,6 +342,20 @@ class ProcVecEnv:
         bounds = self.bounds
         for w in range(len(self.remotes)):
             self._send(w, ("step", actions[bounds[w] : bounds[w + 1]]))
+        return self._gather()
+
+    def act_and_step(self, act: Callable[[slice], np.ndarray]) -> tuple[np.ndarray, StepBatch]:
+        """Double-buffered sampling (`RunConfig.double_buffer`): `act(rows)` chooses the actions of one
+        worker's envs (`rows` of the vector env), which go to that worker at once, so its engines step
+        while `act` chooses the next worker's. The actions of all envs and their step, as `step` returns it."""
+        chosen = []
+        for w in range(len(self.remotes)):
+            chosen.append(act(slice(int(self.bounds[w]), int(self.bounds[w + 1]))))
+            self._send(w, ("step", chosen[-1]))
+        return np.concatenate(chosen), self._gather()
+
+    def _gather(self) -> StepBatch:
+        """Every worker's reply to its step command, as one batch (the true final observations put back)."""
         parts = [self._recv(w) for w in range(len(self.remotes))]
         obs = obs_util.concat([p.obs for p in parts])
         final = obs_util.tree_map(np.copy, obs)

@@ -184,12 +184,21 @@ class A2C:
         self.n_updates = 0
 
     # -- acting -------------------------------------------------------------------------------------------
-    def act(self, obs: obs_util.Obs, env_steps: int | None) -> np.ndarray:
-        """Sample an action per env from the current policy (and advance the LSTM state)."""
-        if self.storage.pos == 0:
+    def act(self, obs: obs_util.Obs, env_steps: int | None, rows: slice | None = None) -> np.ndarray:
+        """Sample an action per env from the current policy (and advance the LSTM state); with `rows`, for
+        those envs only (`obs` theirs), the others' states untouched: double-buffered sampling acts on one
+        env worker's envs at a time, in row order, and so draws what one call on all envs would."""
+        if self.storage.pos == 0 and (rows is None or rows.start == 0):
             self.storage.initial_state = (self.state[0].clone(), self.state[1].clone())
         with torch.no_grad():
-            logits, _, self.state = self.net.step(obs_util.to_tensor(obs), self.state, torch.from_numpy(self.starts))
+            starts = torch.from_numpy(self.starts if rows is None else self.starts[rows])
+            if rows is None:
+                logits, _, self.state = self.net.step(obs_util.to_tensor(obs), self.state, starts)
+            else:
+                state = (self.state[0][:, rows], self.state[1][:, rows])
+                logits, _, (h, c) = self.net.step(obs_util.to_tensor(obs), state, starts)
+                self.state = (self.state[0].clone(), self.state[1].clone())  # never write into a saved state
+                self.state[0][:, rows], self.state[1][:, rows] = h, c
             actions: np.ndarray = torch.distributions.Categorical(logits=logits).sample().numpy()
             return actions
 

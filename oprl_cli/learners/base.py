@@ -60,7 +60,9 @@ class Learner(Protocol):
 class SingleLearner(Protocol):
     """One member's learner (A2C): the same methods without the member index."""
 
-    def act(self, obs: Any, env_steps: int | None) -> np.ndarray: ...
+    def act(self, obs: Any, env_steps: int | None, rows: slice | None = None) -> np.ndarray:
+        """The actions of the envs `rows` (all: None; `obs` theirs), drawn as one call on all would draw them."""
+        ...
 
     def observe(self, obs: Any, actions: np.ndarray, step: Any) -> None: ...
 
@@ -95,6 +97,10 @@ class SingleMember:
 
     def act(self, obs: Sequence[Any], env_steps: Sequence[int | None]) -> list[np.ndarray]:
         return [self.learner.act(obs[0], env_steps[0])]
+
+    def act_rows(self, obs: Any, env_steps: int | None, rows: slice) -> np.ndarray:
+        """The actions of the envs `rows` alone (`obs` theirs): double-buffered sampling (trainer.py)."""
+        return self.learner.act(obs, env_steps, rows)
 
     def observe(self, members: list[int], obs: Any, actions: np.ndarray, step: Any) -> None:
         self.learner.observe(obs_util.index(obs, 0), actions[0], type(step)(*(obs_util.index(f, 0) for f in step)))
