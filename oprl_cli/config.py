@@ -276,9 +276,8 @@ class RunConfig:
     side by side and the policy on 2 threads, so splitting a phase only loses that parallelism. It may
     pay where the cores outnumber what one phase uses. Operational like `torch_threads`: the actions
     are drawn from the same RNG in the same order, so a run takes the same actions as with `false`
-    unless a forward pass on one worker's envs rounds otherwise than one on all (it may: 2 envs against
-    4 differ by 1.5e-8 in the LSTM state; Doom's 8 against 16 are equal on this project's machine).
-    Elsewhere (no env workers, a population) it changes nothing."""
+    unless a forward pass on one worker's envs rounds otherwise than one on all (it may, for some batch
+    sizes: then the nets agree to rounding, test_a2c). Elsewhere (no env workers, a population) it changes nothing."""
     log_interval: int = 1_000
     """Env steps between logged learner metrics (loss, epsilon, env steps per second)."""
     budget: str = "quick"

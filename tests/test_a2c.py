@@ -184,11 +184,10 @@ def test_channels_last_lays_out_the_convolutions_and_computes_what_the_contiguou
         torch.testing.assert_close(fast_w(obs, actions), slow_w(obs, actions), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.xdist_group("doom")
 def test_double_buffered_sampling_trains_the_same_run_as_the_serial_loop(monkeypatch):
-    """`double_buffer` (operational): the policy acting on one env worker's envs while the other's engines
-    step draws the same actions as acting on all envs at once, so the episodes are the same; the net is
-    the same to rounding (a forward pass on 2 envs rounds its LSTM state otherwise than one on 4: 1.5e-8)."""
+    """`double_buffer` (operational): the policy acting on one env worker's envs while the other's step
+    draws the same actions as acting on all envs at once, so the episodes are the same; the net is the
+    same to rounding (a forward pass on 2 envs may round otherwise than one on 4)."""
     parts = []
     act_and_step = ProcVecEnv.act_and_step
 
@@ -199,11 +198,10 @@ def test_double_buffered_sampling_trains_the_same_run_as_the_serial_loop(monkeyp
     monkeypatch.setattr(ProcVecEnv, "act_and_step", counted)
     runs, logged = {}, {}
     for double in (True, False):
-        overrides = {"n_envs": 4, "env_workers": 2, "total_steps": 600, "double_buffer": double}
-        cfg = resolve("doom", "quick", overrides, EXPERIMENTS)
+        cfg = tiny_a2c(n_envs=4, env_workers=2, total_steps=800, double_buffer=double)
         logged[double] = []
         runs[double] = train(cfg, log=lambda metrics, step, out=logged[double]: out.append((step, metrics)))
-    assert parts == [2] * 150  # the double-buffered run's 600 env steps / 4 envs, by 2 workers; the other's none
+    assert parts == [2] * 200  # the double-buffered run's 800 env steps / 4 envs, by 2 workers; the other's none
     assert runs[True].episodes == runs[False].episodes > 0  # episodes ended: autoreset, final obs
     episodes = [[(s, m) for s, m in logged[d] if "rollout/ep_len" in m] for d in (True, False)]
     assert episodes[0] == episodes[1]  # every episode's length and return vector, at the same env step
