@@ -130,12 +130,24 @@ class PopulationEnvs:
     ) -> tuple[np.ndarray | None, StepBatch | BaseException]:
         """Member m's envs stepped one worker at a time, `act(rows)` choosing each worker's actions as it
         goes (`ProcVecEnv.act_and_step`; `parts(m)` >= 1): all its actions and its step, or (None, the
-        exception its envs raised)."""
+        exception its envs raised). An error of `act` itself is raised, as `learner.act`'s is in `step`'s loop."""
         venv = self.own[m]
         assert isinstance(venv, ProcVecEnv)  # the trainer asks `parts` first
+        acting_failed = False
+
+        def acting(rows: slice) -> np.ndarray:
+            nonlocal acting_failed
+            try:
+                return act(rows)
+            except Exception:
+                acting_failed = True
+                raise
+
         try:
-            return venv.act_and_step(act)
+            return venv.act_and_step(acting)
         except Exception as exc:  # noqa: BLE001 -- this member's envs failed: it fails alone
+            if acting_failed:
+                raise
             return None, exc
 
     def snapshot(self, m: int) -> bytes | None:
