@@ -5,8 +5,9 @@ Every figure is the median of `repeats` runs with its spread (min-max). Sections
   learner ceiling (what DQN's own updates alone would allow), ratios;
 - population: member env steps/s of P = 1, 8, 45 delivery children trained as one population, against
   P = 1 (oprl_cli/bench_population.py);
-- doom: raw env steps/s with 1 and 2 pinned processes, A2C end-to-end env steps/s, the A2C learner
-  ceiling, ratios;
+- doom: raw env steps/s with 1 and 2 pinned processes, A2C end-to-end env steps/s (main-only in its
+  variants; OP-RL against it, with its WeightUpdates' share of the loop), the A2C learner ceiling, one
+  WeightUpdate on the committed Doom buffer per fit, ratios;
 - balancer: one OP-RL WeightUpdate phase and the OP-Pareto ranking as the buffer size M grows, with the
   fitted growth exponent (log-log slope);
 - tracking: the share of a quick run's wall time spent in MLflow calls;

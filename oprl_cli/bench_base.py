@@ -56,6 +56,9 @@ class Sizes:
     train_steps: int = 20_000
     doom_env_steps: int = 5_000
     doom_train_steps: int = 40_000
+    doom_oprl_steps: int = 120_000
+    """OP-RL's Doom loop: at M = 500 its first WeightUpdate comes after ~50-60k env steps, the next ones
+    every M - K = 350 episodes (~35k env steps while the episodes are short)."""
     update_repeats: int = 200
     buffer_sizes: tuple[int, ...] = (100, 300, 1000, 3000)
     weight_updates: int = 200
@@ -75,6 +78,7 @@ class Sizes:
             train_steps=5_000,
             doom_env_steps=2_000,
             doom_train_steps=8_000,
+            doom_oprl_steps=8_000,
             update_repeats=50,
             buffer_sizes=(100, 300, 1000, 3000),
             weight_updates=20,

@@ -10,6 +10,7 @@ import numpy as np
 
 from oprl_cli.bench_base import Figure, Sizes, delivery_cfg
 from oprl_cli.bench_doom_fit import bench_doom_fit
+from oprl_cli.bench_population import bench_doom_sweep
 
 
 # -- charging & delivery -------------------------------------------------------------------------------------
@@ -75,6 +76,7 @@ def _trainer_sps(cfg) -> tuple[float, dict[str, float]]:
     shares: dict[str, list[float]] = {}
     cores = sorted(os.sched_getaffinity(0))
     marks: list[tuple[float, float] | None] = []
+    balancer: list[float] = []  # OP-RL: the seconds of each WeightUpdate (balance/oprl.py)
 
     def log(metrics: dict[str, float], step: int) -> None:
         if not marks:  # the first log: the envs are up and the loop is running (engine start-up excluded)
@@ -82,9 +84,13 @@ def _trainer_sps(cfg) -> tuple[float, dict[str, float]]:
         for k, v in metrics.items():
             if k.startswith("perf/share_"):
                 shares.setdefault(k.removeprefix("perf/share_"), []).append(v)
+        if "perf/balancer_seconds" in metrics:
+            balancer.append(metrics["perf/balancer_seconds"])
 
     result = train(cfg, log)
     out = {k: float(np.mean(v)) for k, v in shares.items()}
+    if balancer:  # over the whole loop, not the mean of the log windows' shares (a window holds 0 or 1 of them)
+        out["weight_updates"], out["balancer_wall_share"] = len(balancer), sum(balancer) / result.wall_seconds
     end = _core_times(cores)
     if marks and marks[0] is not None and end is not None and end[1] > marks[0][1]:
         out["cores_busy"] = (end[0] - marks[0][0]) / (end[1] - marks[0][1])
@@ -320,9 +326,12 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
     core_limit = _core_limit(cores, float(np.median(one)), ceilings, act_seconds, default.n_envs)
     # interleaved (A, B, A, B, ...): a slower spell of this shared machine hits both settings alike
     runs: dict[str, list[tuple[float, dict[str, float]]]] = {label: [] for label, _ in variants}
+    oprl_cfg = _doom_oprl(sizes)
+    oprl_runs: list[tuple[float, dict[str, float]]] = []
     for _ in range(sizes.repeats):
         for label, cfg in variants:
             runs[label].append(_trainer_sps_in_process(cfg, spins[label]) if label in spins else _trainer_sps(cfg))
+        oprl_runs.append(_trainer_sps(oprl_cfg))
     for label, cfg in variants:
         sps = [r[0] for r in runs[label]]
         busy = [r[1].pop("cores_busy") for r in runs[label] if "cores_busy" in r[1]]
@@ -386,7 +395,52 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
                 notes="medians of the interleaved runs above",
             )
         )
-    return figures + bench_doom_fit(sizes)
+    figures += _oprl_figures(oprl_cfg, oprl_runs, median[default_label])
+    return figures + bench_doom_sweep(sizes) + bench_doom_fit(sizes)
+
+
+def _doom_oprl(sizes: Sizes) -> Any:
+    """The `oprl` grid's run (Appendix C-B: M = 500, K = 150) with the policy learning from the first step
+    (`policy_waits` off): its loop costs what a run's does after its first WeightUpdate, from the start."""
+    from oprl_cli.experiments import resolve
+
+    overrides = {"scheme.name": "oprl", "total_steps": sizes.doom_oprl_steps, "scheme.oprl.policy_waits": False}
+    return resolve("doom", "quick", overrides)
+
+
+def _oprl_figures(cfg: Any, runs: list[tuple[float, dict[str, float]]], main_sps: float) -> list[Figure]:
+    """Issue 36, items 3-4: OP-RL's loop against main-only's (both measured in this bench, interleaved), and
+    its WeightUpdates' share of the loop's wall time."""
+    from oprl_cli.trainer import _Clock
+
+    sps = [r[0] for r in runs]
+    updates = [int(r[1].get("weight_updates", 0)) for r in runs]
+    shares = {k: float(np.mean([r[1].get(k, 0.0) for r in runs])) for k in _Clock.PHASES}
+    top = ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
+    figures = [
+        Figure(
+            "doom",
+            f"A2C trainer (oprl, M {cfg.scheme.oprl.capacity}, K {cfg.scheme.oprl.retain}) / A2C trainer (main)",
+            "env steps/s",
+            sps,
+            "A2C trainer (main), the default above",
+            main_sps,
+            f"{cfg.total_steps:,} env steps, the policy learning from the start; {min(updates)}-{max(updates)} "
+            f"WeightUpdates a run; loop time (mean of the log windows): {top}; target >= 1,600 env steps/s",
+        )
+    ]
+    if all(updates):
+        figures.append(
+            Figure(
+                "doom",
+                "OP-RL WeightUpdates' share of the loop's wall time (oprl trainer above)",
+                "share",
+                [r[1]["balancer_wall_share"] for r in runs],
+                notes="the sum of a run's perf/balancer_seconds over its training wall time; target <= 0.15. The "
+                "weight net's forward on each rollout runs in the update phase: the ratio above counts it",
+            )
+        )
+    return figures
 
 
 def _core_limit(
