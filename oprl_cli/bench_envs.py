@@ -13,6 +13,11 @@ from oprl_cli.bench_doom_fit import bench_doom_fit
 from oprl_cli.bench_population import bench_doom_sweep
 
 
+def _top_shares(shares: dict[str, float]) -> str:
+    """The loop's four largest phases by share of its time, largest first: "env 41%, update 34%, ..."."""
+    return ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
+
+
 # -- charging & delivery -------------------------------------------------------------------------------------
 def _random_steps_sps(venv, n_actions: int, vector_steps: int, seed: int) -> float:
     """Env steps/s of `venv` stepped with uniform random actions (no policy), timed after its reset; closes it."""
@@ -226,7 +231,7 @@ def bench_delivery(sizes: Sizes) -> list[Figure]:
         runs = [_trainer_sps(delivery_cfg(sizes, scheme, **extra)) for _ in range(sizes.repeats)]
         sps = [r[0] for r in runs]
         shares = {k: round(float(np.mean([r[1].get(k, 0.0) for r in runs])), 3) for k in runs[0][1]}
-        top = ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
+        top = _top_shares(shares)
         figures.append(
             Figure(
                 "delivery",
@@ -336,7 +341,7 @@ def bench_doom(sizes: Sizes) -> list[Figure]:
         sps = [r[0] for r in runs[label]]
         busy = [r[1].pop("cores_busy") for r in runs[label] if "cores_busy" in r[1]]
         shares = {k: float(np.mean([r[1].get(k, 0.0) for r in runs[label]])) for k in runs[label][0][1]}
-        top = ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
+        top = _top_shares(shares)
         note = f"16 envs, {cfg.env_workers} env workers; loop time: {top}; target >= 1,500 env steps/s"
         figures.append(
             Figure("doom", f"A2C trainer (main), {label} / {raw_name}", "env steps/s", sps, raw_name, raw_limit, note)
@@ -416,7 +421,7 @@ def _oprl_figures(cfg: Any, runs: list[tuple[float, dict[str, float]]], main_sps
     sps = [r[0] for r in runs]
     updates = [int(r[1].get("weight_updates", 0)) for r in runs]
     shares = {k: float(np.mean([r[1].get(k, 0.0) for r in runs])) for k in _Clock.PHASES}
-    top = ", ".join(f"{k} {v:.0%}" for k, v in sorted(shares.items(), key=lambda kv: -kv[1])[:4])
+    top = _top_shares(shares)
     figures = [
         Figure(
             "doom",
